@@ -1,0 +1,1 @@
+"""crashcast: the command line that composes service/, workers/ and api/."""

@@ -1,0 +1,3 @@
+from crashcast.cli import main
+
+main()

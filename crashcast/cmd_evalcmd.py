@@ -1,0 +1,9 @@
+"""CLI commands registered on the main typer app."""
+
+from __future__ import annotations
+
+import typer
+
+
+def register(app: typer.Typer) -> None:
+    """Add this module's commands to `app`."""
