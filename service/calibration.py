@@ -122,7 +122,10 @@ class Calibration:
         vp1_h = vp1 if vp1.size == 3 else np.append(vp1, 1.0)
         vp2_h = vp2 if vp2.size == 3 else np.append(vp2, 1.0)
         if np.linalg.norm(np.cross(vp1_h / np.linalg.norm(vp1_h), vp2_h / np.linalg.norm(vp2_h))) < 1e-12:
-            raise CalibrationError("vp1 and vp2 are the same point; expected two distinct vanishing points")
+            raise CalibrationError(
+                "vp1 and vp2 are the same point (are all segments parallel, or both groups along one direction?); "
+                "expected one group along the road and one across it"
+            )
         if self.scale is not None and not (np.isfinite(self.scale) and self.scale > 0):
             raise CalibrationError(f"scale must be a positive finite number of metres per unit, got {self.scale}")
         f = focal_from_vps(vp1_h, vp2_h, pp)
