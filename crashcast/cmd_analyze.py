@@ -1,9 +1,92 @@
-"""CLI commands registered on the main typer app."""
+"""`crashcast analyze`: the whole per-camera pipeline over one video file, offline."""
 
 from __future__ import annotations
 
+import json
+from pathlib import Path
+
 import typer
+
+from service.calibration import CalibrationError
+from service.calibration_file import load_calibration
+from service.video import VideoError, open_video
 
 
 def register(app: typer.Typer) -> None:
-    """Add this module's commands to `app`."""
+    app.command()(analyze)
+
+
+def analyze(
+    video: Path = typer.Argument(..., help="video file"),
+    calibration: Path = typer.Option(..., "--calibration", "-c", help="calibration JSON (either form)"),
+    out: Path = typer.Option(..., "--out", "-o", help="output folder"),
+    detector: str = typer.Option("motion", "--detector", help="motion | onnx"),
+    model: Path | None = typer.Option(None, "--model", help="ONNX model file (with --detector onnx)"),
+    roi: str | None = typer.Option(None, "--roi", help="road region: JSON list of [x, y] or a file holding one"),
+    annotated: Path | None = typer.Option(None, "--annotated", help="write an annotated video here (.mp4)"),
+    max_frames: int | None = typer.Option(None, "--max-frames", min=1, help="stop after this many frames"),
+    speed_limit: float | None = typer.Option(None, "--speed-limit", help="speed limit km/h (speeding alerts)"),
+    quiet: bool = typer.Option(False, "--quiet", "-q", help="no progress bar"),
+) -> None:
+    """Detect, track, measure, predict and warn over VIDEO; write system.json, states.jsonl,
+    alerts.jsonl and timing.json into OUT."""
+    from service.analyze import analyze_video, load_roi
+    from service.danger_config import DangerConfig
+    from service.detect.base import DetectorError, make_detector
+    from service.pipeline import PipelineConfig
+
+    def fail(msg: str) -> None:
+        typer.echo(f"error: {msg}", err=True)
+        raise typer.Exit(2)
+
+    try:
+        cap, info = open_video(video)
+        cap.release()
+    except VideoError as err:
+        fail(str(err))
+    try:
+        cal = load_calibration(calibration, image_size=(info.width, info.height))
+        cal.metres_per_unit  # noqa: B018 - raises with a clear message when the scale is missing
+    except CalibrationError as err:
+        fail(str(err))
+    try:
+        roi_pts = load_roi(roi)
+    except (ValueError, OSError) as err:
+        fail(str(err))
+    opts: dict = {}
+    if detector == "onnx":
+        if model is None:
+            fail("--detector onnx needs --model PATH to an ONNX detection model")
+        opts["model"] = str(model)
+    elif model is not None:
+        fail("--model is only used with --detector onnx")
+    try:
+        det = make_detector(detector, **opts)
+    except (DetectorError, OSError) as err:
+        fail(str(err))
+    danger = DangerConfig(speed_limit_kmh=speed_limit) if speed_limit else DangerConfig()
+    config = PipelineConfig(roi=roi_pts, danger=danger)
+
+    total = info.frames if max_frames is None else min(max_frames, info.frames or max_frames)
+    if quiet:
+        summary = analyze_video(video, cal, det, out, config, annotated, max_frames)
+    else:
+        with typer.progressbar(length=max(total, 1), label=f"analyze {video.name}", file=None) as bar:
+            last = [0]
+
+            def progress(done: int, _total: int) -> None:
+                bar.update(done - last[0])
+                last[0] = done
+
+            summary = analyze_video(video, cal, det, out, config, annotated, max_frames, progress)
+    typer.echo(
+        json.dumps(
+            {
+                "frames": summary.frames,
+                "fps": round(summary.fps, 2),
+                "vehicles": summary.vehicles,
+                "alerts": summary.alerts,
+                "out": str(out),
+            }
+        )
+    )

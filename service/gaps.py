@@ -52,6 +52,30 @@ def _edges_cross(q1: np.ndarray, q2: np.ndarray) -> np.ndarray:
     return np.any(proper & boxes, axis=(-2, -1))
 
 
+def _touching(q1: np.ndarray, q2: np.ndarray) -> np.ndarray:
+    """Whether quadrangles q1[p] and q2[p] (P, 4, 2) meet: an edge crossing or containment.
+
+    Same answer as `_edges_cross` plus the two `_inside` tests, with the orientation of
+    every vertex against every edge computed once (fewer, larger array operations).
+    """
+    e1 = np.roll(q1, -1, axis=1) - q1
+    e2 = np.roll(q2, -1, axis=1) - q2
+    r = q2[:, None, :, :] - q1[:, :, None, :]  # r[p, k, m] = q2_m - q1_k
+    o1 = e1[:, :, None, 0] * r[..., 1] - e1[:, :, None, 1] * r[..., 0]  # q2_m against edge k of q1
+    o2 = e2[:, None, :, 1] * r[..., 0] - e2[:, None, :, 0] * r[..., 1]  # q1_k against edge m of q2
+    # edge k of q1 vs edge l of q2: q2_l, q2_l+1 on opposite sides of k and q1_k, q1_k+1 of l
+    s1 = o1 * np.roll(o1, -1, axis=2)  # (P, k, l)
+    s2 = o2 * np.roll(o2, -1, axis=1)  # (P, k, l)
+    hit = (s1 <= 0) & (s2 <= 0)
+    flat = (o1 == 0) & (np.roll(o1, -1, axis=2) == 0)  # collinear edges: need overlapping extents
+    if np.any(flat & hit):
+        a, b = q1[:, :, None, :], np.roll(q1, -1, axis=1)[:, :, None, :]
+        c, d = q2[:, None, :, :], np.roll(q2, -1, axis=1)[:, None, :, :]
+        boxes = np.all((np.minimum(a, b) <= np.maximum(c, d)) & (np.minimum(c, d) <= np.maximum(a, b)), axis=-1)
+        hit &= ~flat | boxes
+    return np.any(hit, axis=(1, 2)) | _inside(q1[:, :1, :], q2)[:, 0] | _inside(q2[:, :1, :], q1)[:, 0]
+
+
 def quad_distance(q1: np.ndarray, q2: np.ndarray) -> np.ndarray:
     """Minimum distance between quadrangles q1, q2 (..., 4, 2), broadcast."""
     q1 = np.asarray(q1, dtype=np.float64)
@@ -67,18 +91,69 @@ def quad_distance(q1: np.ndarray, q2: np.ndarray) -> np.ndarray:
     return np.where(touching, 0.0, dist)
 
 
+def _as_quads(footprints: np.ndarray) -> np.ndarray:
+    fp = np.asarray(footprints, dtype=np.float64)
+    if fp.ndim == 2 and fp.shape == (0, 0):
+        fp = fp.reshape(0, 4, 2)
+    if fp.ndim != 3 or fp.shape[1:] != (4, 2):
+        raise ValueError(f"footprints must have shape (N, 4, 2) (N quadrangles of 4 road points), got {fp.shape}")
+    if not np.all(np.isfinite(fp)):
+        raise ValueError("footprints contain NaN or infinite coordinates; expected finite road positions in metres")
+    return fp
+
+
 def pairwise_gaps(footprints: np.ndarray) -> np.ndarray:
     """(N, N) gaps in the footprints' units between all N quadrangles (N, 4, 2).
 
-    Symmetric with a zero diagonal; computed over the upper triangle only.
+    Symmetric with a zero diagonal.  Exact: the 32 vertex-to-edge candidates for every pair
+    come from one dense (4N, 4N) point-to-segment table (all vertices against all edges,
+    squared, no per-pair temporaries); the intersection test, the only other thing a gap
+    needs, runs only for pairs whose bounding boxes overlap, since others cannot touch.
     """
-    fp = np.asarray(footprints, dtype=np.float64).reshape(-1, 4, 2)
+    fp = _as_quads(footprints)
     n = len(fp)
-    out = np.zeros((n, n))
     if n < 2:
-        return out
-    i, j = np.triu_indices(n, k=1)
-    d = quad_distance(fp[i], fp[j])
-    out[i, j] = d
-    out[j, i] = d
+        return np.zeros((n, n))
+    # Vertex-major order (index k * n + i for vertex k of quad i) so that the 16 candidates of
+    # a pair sit in 16 contiguous (n, n) blocks: the minimum is 15 elementwise passes.
+    a = fp.transpose(1, 0, 2).reshape(-1, 2)  # vertices, which are also the edges' start points
+    ab = np.roll(fp, -1, axis=1).transpose(1, 0, 2).reshape(-1, 2) - a
+    ax, ay = a[:, 0], a[:, 1]
+    len2 = np.einsum("ek,ek->e", ab, ab)
+    inv = np.divide(1.0, len2, out=np.zeros_like(len2), where=len2 > 0)  # a point edge: t = 0
+    abx, aby = ab[:, 0], ab[:, 1]
+    abx_n, aby_n = abx * inv, aby * inv
+    # dx[p, e] = vertex p - start of edge e; in-place passes keep temporaries to two.
+    dx = np.subtract.outer(ax, ax)
+    dy = np.subtract.outer(ay, ay)
+    t = dx * abx_n
+    tmp = dy * aby_n
+    t += tmp
+    np.clip(t, 0.0, 1.0, out=t)
+    np.multiply(t, abx, out=tmp)
+    dx -= tmp
+    np.multiply(t, aby, out=tmp)
+    dy -= tmp
+    dx *= dx
+    dy *= dy
+    dx += dy
+    blocks = dx.reshape(4, n, 4, n)
+    d2 = blocks[0, :, 0].copy()  # vertices of i to edges of j
+    for k in range(4):
+        for e in range(4):
+            if k or e:
+                np.minimum(d2, blocks[k, :, e], out=d2)
+    np.minimum(d2, d2.T, out=d2)
+    out = np.sqrt(d2)
+    # Intersections (zero gap) are only possible between overlapping bounding boxes.
+    lo, hi = fp.min(axis=1), fp.max(axis=1)
+    overlap = (lo[:, None, 0] <= hi[None, :, 0]) & (lo[None, :, 0] <= hi[:, None, 0])
+    overlap &= (lo[:, None, 1] <= hi[None, :, 1]) & (lo[None, :, 1] <= hi[:, None, 1])
+    i, j = np.nonzero(np.triu(overlap, k=1))
+    if len(i):
+        q1, q2 = fp[i], fp[j]
+        touching = _touching(q1, q2)
+        out[i[touching], j[touching]] = 0.0
+        out[j[touching], i[touching]] = 0.0
+    np.fill_diagonal(out, 0.0)
     return out

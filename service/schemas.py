@@ -56,6 +56,7 @@ class FrameState(BaseModel):
     vehicles: list[VehicleState] = Field(default_factory=list)
     camera: str | None = None
     captured_at: float | None = Field(default=None, description="unix time the frame was captured")
+    danger_max: float | None = Field(default=None, description="highest danger-map value over the horizons")
 
 
 class Alert(BaseModel):

@@ -63,7 +63,9 @@ def make_detector(kind: str, **config: Any) -> Detector:
 
         cls = OnnxDetector
         if config.get("model") in (None, ""):
-            raise DetectorError("the onnx detector needs a model file: make_detector('onnx', model='path/to/model.onnx')")
+            raise DetectorError(
+                "the onnx detector needs a model file: make_detector('onnx', model='path/to/model.onnx')"
+            )
     else:
         raise DetectorError(f"unknown detector kind {kind!r}; expected one of {', '.join(DETECTOR_KINDS)}")
     accepted = [p for p in inspect.signature(cls.__init__).parameters if p != "self"]

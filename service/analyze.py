@@ -1,0 +1,160 @@
+"""`crashcast analyze`: run the pipeline over one video file and write its results.
+
+Outputs in the chosen folder: ``system.json`` (BrnoCompSpeed system-result format plus
+``speed_kmh`` per car), ``states.jsonl`` (one line a frame), ``alerts.jsonl`` (one line an
+alert or incident update) and ``timing.json`` (frames, wall seconds, ms per stage).
+"""
+
+from __future__ import annotations
+
+import json
+import time
+from collections.abc import Callable
+from dataclasses import dataclass, field
+from pathlib import Path
+
+import cv2
+import numpy as np
+
+from service.annotate import annotate_frame
+from service.calibration import Calibration
+from service.detect.base import Detector
+from service.pipeline import STAGES, CameraPipeline, PipelineConfig
+from service.video import frames
+
+ProgressFn = Callable[[int, int], None]
+
+
+@dataclass
+class CarTrack:
+    """A vehicle's history as BrnoCompSpeed's result format wants it."""
+
+    cls: str
+    frames: list[int] = field(default_factory=list)
+    pos_x: list[float] = field(default_factory=list)
+    pos_y: list[float] = field(default_factory=list)
+    speed_kmh: float = 0.0
+
+
+@dataclass
+class AnalyzeSummary:
+    frames: int
+    wall_s: float
+    fps: float
+    vehicles: int
+    alerts: int
+    timing_ms: dict[str, float]
+
+
+def analyze_video(
+    video: str | Path,
+    cal: Calibration,
+    detector: Detector,
+    out_dir: str | Path,
+    config: PipelineConfig | None = None,
+    annotated: str | Path | None = None,
+    max_frames: int | None = None,
+    progress: ProgressFn | None = None,
+) -> AnalyzeSummary:
+    out = Path(out_dir)
+    out.mkdir(parents=True, exist_ok=True)
+    info, stream = frames(video, max_frames)
+    total = info.frames if max_frames is None else min(max_frames, info.frames or max_frames)
+    pipeline = CameraPipeline(cal, detector, config)
+    cars: dict[int, CarTrack] = {}
+    stage_ms = dict.fromkeys(("decode", *STAGES, "write"), 0.0)
+    writer: cv2.VideoWriter | None = None
+    n = n_alerts = 0
+    t_start = time.perf_counter()
+    with (out / "states.jsonl").open("w") as states_f, (out / "alerts.jsonl").open("w") as alerts_f:
+        for idx, t, frame, decode_ms in stream:
+            stage_ms["decode"] += decode_ms
+            res = pipeline.process(frame, t, idx)
+            for k, v in res.timing_ms.items():
+                stage_ms[k] += v
+            t0 = time.perf_counter()
+            states_f.write(res.state.model_dump_json(by_alias=True, exclude_none=True) + "\n")
+            for a in res.alerts:
+                alerts_f.write(a.model_dump_json(exclude_none=True) + "\n")
+            n_alerts += len(res.alerts)
+            for v in res.state.vehicles:
+                rec = res.records.get(v.id)
+                if rec is None or rec.contact_px is None or not rec.measured:
+                    continue
+                car = cars.setdefault(v.id, CarTrack(cls=v.cls))
+                car.frames.append(idx)
+                car.pos_x.append(float(rec.contact_px[0]))
+                car.pos_y.append(float(rec.contact_px[1]))
+                car.speed_kmh = v.speed_kmh  # the smoothed speed at its last appearance, as the paper
+            if annotated is not None:
+                if writer is None:
+                    Path(annotated).parent.mkdir(parents=True, exist_ok=True)
+                    writer = cv2.VideoWriter(
+                        str(annotated), cv2.VideoWriter_fourcc(*"mp4v"), info.fps, (frame.shape[1], frame.shape[0])
+                    )
+                writer.write(annotate_frame(frame, cal, res, res.alerts))
+            stage_ms["write"] += (time.perf_counter() - t0) * 1e3
+            n += 1
+            if progress is not None:
+                progress(n, total)
+    if writer is not None:
+        writer.release()
+    wall = time.perf_counter() - t_start
+    system = {
+        "camera_calibration": {
+            "vp1": [float(v) for v in cal.vp1],
+            "vp2": [float(v) for v in cal.vp2],
+            "pp": [float(v) for v in cal.pp],
+            "scale": cal.scale,
+        },
+        "cars": [
+            {
+                "id": cid,
+                "class": c.cls,
+                "frames": c.frames,
+                "posX": c.pos_x,
+                "posY": c.pos_y,
+                "speed_kmh": c.speed_kmh,
+            }
+            for cid, c in sorted(cars.items())
+            if len(c.frames) >= 2
+        ],
+    }
+    (out / "system.json").write_text(json.dumps(system))
+    per_frame = {k: (v / n if n else 0.0) for k, v in stage_ms.items()}
+    summary = AnalyzeSummary(
+        frames=n,
+        wall_s=wall,
+        fps=n / wall if wall > 0 else 0.0,
+        vehicles=len(system["cars"]),
+        alerts=n_alerts,
+        timing_ms=per_frame,
+    )
+    timing = {
+        "frames": n,
+        "wall_s": wall,
+        "fps": summary.fps,
+        "video_fps": info.fps,
+        "image_size": [info.width, info.height],
+        "ms_per_frame": per_frame,
+    }
+    (out / "timing.json").write_text(json.dumps(timing, indent=1))
+    return summary
+
+
+def load_roi(value: str | None) -> list[list[float]] | None:
+    """ROI from a JSON file path or an inline JSON list of [x, y] points."""
+    if value is None:
+        return None
+    p = Path(value)
+    text = p.read_text() if p.exists() else value
+    try:
+        pts = json.loads(text)
+    except json.JSONDecodeError as err:
+        raise ValueError(f"--roi must be a JSON list of [x, y] image points or a file holding one: {err.msg}") from None
+    if isinstance(pts, dict):
+        pts = pts.get("roi")
+    arr = np.asarray(pts, dtype=np.float64) if isinstance(pts, list) else np.zeros((0,))
+    if arr.ndim != 2 or arr.shape[1] != 2 or len(arr) < 3 or not np.all(np.isfinite(arr)):
+        raise ValueError("--roi must be a polygon of at least 3 [x, y] image points")
+    return arr.tolist()

@@ -1,0 +1,104 @@
+"""Danger and event thresholds (DESIGN.md steps 6 and 7), part of a camera's config (``thresholds``).
+
+Defaults follow the surrogate-safety literature (FHWA SSAM: TTC 1.5 s, PET 1.5 s, DRAC 3.4 m/s²)
+and work on the synthetic world.  Every knob is here so that a camera can be tuned without code;
+unknown names are refused so that a typo does not silently leave a default in force.
+"""
+
+from __future__ import annotations
+
+from typing import Annotated
+
+from pydantic import BaseModel, ConfigDict, Field, model_validator
+
+Pos = Annotated[float, Field(gt=0)]
+NonNeg = Annotated[float, Field(ge=0)]
+Prob = Annotated[float, Field(gt=0, le=1)]
+
+
+class DangerConfig(BaseModel):
+    """All thresholds of the danger measures, the danger map and the alert logic (SI units unless named)."""
+
+    model_config = ConfigDict(extra="forbid", frozen=True)
+
+    # --- surrogate safety measures -------------------------------------------------------------
+    ttc_s: Pos = Field(1.5, description="conflict when time to collision is at or below this")
+    pet_s: Pos = Field(1.5, description="conflict when post-encroachment time is at or below this (angle >= 30 deg)")
+    drac_mps2: Pos = Field(3.4, description="conflict when the deceleration rate to avoid the crash reaches this")
+    ttc_horizon_s: Pos = Field(10.0, description="TTC is computed exactly up to this; longer counts as undefined")
+    min_closing_mps: NonNeg = Field(0.05, description="relative speed below which two vehicles are not closing")
+    headway_s: Pos = Field(1.0, description="close following when the time gap to the leader is below this")
+    headway_min_speed_kmh: NonNeg = Field(30.0, description="close following only counts above this speed")
+    follow_lateral_overlap_m: NonNeg = Field(0.5, description="leader/follower need this much lateral overlap")
+    close_following_sustain_s: NonNeg = Field(2.0, description="headway must stay low this long")
+    min_conflict_speed_kmh: NonNeg = Field(10.0, description="pairs whose faster vehicle is slower raise nothing")
+    conflict_sustain_s: NonNeg = Field(0.2, description="TTC/DRAC must stay beyond threshold this long")
+    min_obs: Annotated[int, Field(ge=1)] = Field(3, description="tracks with fewer observations raise nothing")
+    grace_s: NonNeg = Field(0.3, description="a condition may lapse this long without resetting its timer")
+    # conflict type by angle between headings (SSAM): rear-end below the first, crossing above the second
+    rear_end_max_deg: Annotated[float, Field(gt=0, lt=180)] = 30.0
+    crossing_min_deg: Annotated[float, Field(gt=0, lt=180)] = 85.0
+    max_decel_mps2: Pos = Field(8.0, description="hardest braking; DRAC at this is severity 1")
+
+    # --- post-encroachment time grid ------------------------------------------------------------
+    pet_cell_m: Pos = Field(0.5, description="cell size of the encroachment grid")
+    pet_window_s: Pos = Field(5.0, description="encroachments older than this are forgotten")
+
+    # --- danger map -----------------------------------------------------------------------------
+    cell_m: Pos = Field(0.25, description="danger-map cell size")
+    extent_m: tuple[float, float, float, float] | None = Field(
+        None, description="(x_min, x_max, y_min, y_max) of the road grid; None follows the vehicles"
+    )
+    map_max_horizon_s: Pos = Field(
+        1.0,
+        description="danger map at every prediction horizon up to this; longer horizons predict ordinary "
+        "approaches that end in braking (TTC 1.5-2 s is a conflict, not yet a crash)",
+    )
+    crash_danger: Prob = Field(0.5, description="crash_predicted when a cell's danger reaches this")
+    crash_predicted_sustain_s: NonNeg = Field(0.08, description="danger must stay high this long")
+    blur_sigmas: Pos = Field(3.5, description="occupancy window reaches this many sigmas beyond the footprint")
+    candidate_sigmas: Pos = Field(
+        2.0, description="vehicles are mapped only where their footprint plus this many sigmas meets another's"
+    )
+    max_window_m: Pos = Field(40.0, description="largest occupancy window side (bounds the cost)")
+
+    # --- crash detected -------------------------------------------------------------------------
+    contact_gap_m: NonNeg = Field(0.05, description="footprints closer than this touch")
+    contact_min_s: NonNeg = Field(0.04, description="contact must last this long (one frame at 25 fps)")
+    impact_decel_mps2: Pos = Field(4.5, description="impact signature: a speed drop at least this steep")
+    decel_window_s: Pos = Field(0.3, description="speed drop measured over this window")
+    impact_window_s: Pos = Field(1.5, description="the signature must come within this of the first contact")
+    min_impact_dv_kmh: NonNeg = Field(3.0, description="relative speed at contact below this is no impact")
+
+    # --- stopped vehicle ------------------------------------------------------------------------
+    stopped_speed_kmh: NonNeg = Field(2.0, description="a vehicle this slow is stopped")
+    stopped_min_s: NonNeg = Field(2.0, description="stopped this long (reported within 5 s)")
+    live_speed_kmh: NonNeg = Field(20.0, description="a lane is live when vehicles pass at least this fast")
+    live_radius_m: Pos = Field(60.0, description="... within this distance of the stopped vehicle")
+    live_window_s: Pos = Field(5.0, description="... within this time")
+    queue_gap_m: NonNeg = Field(12.0, description="a stopped vehicle this close behind another is queued, not broken")
+
+    # --- speeding -------------------------------------------------------------------------------
+    speed_limit_kmh: Pos | None = Field(None, description="per-camera limit; None disables speeding alerts")
+    speeding_tolerance_kmh: NonNeg = Field(5.0)
+    speeding_sustain_s: NonNeg = Field(1.0)
+
+    # --- incidents ------------------------------------------------------------------------------
+    incident_close_s: Pos = Field(5.0, description="an incident not seen for this long is closed")
+    severity_step: Annotated[float, Field(gt=0, le=1)] = Field(0.1, description="re-alert when severity rises this")
+    update_period_s: Pos | None = Field(5.0, description="re-alert an open incident at least this often")
+    hotspot_cell_m: Pos = Field(2.0, description="hot-spot grid cell size")
+
+    @model_validator(mode="after")
+    def _consistent(self) -> DangerConfig:
+        if self.crossing_min_deg <= self.rear_end_max_deg:
+            raise ValueError(
+                f"crossing_min_deg ({self.crossing_min_deg}) must exceed rear_end_max_deg ({self.rear_end_max_deg})"
+            )
+        if self.extent_m is not None:
+            x0, x1, y0, y1 = self.extent_m
+            if not (x1 > x0 and y1 > y0):
+                raise ValueError(f"extent_m must be (x_min, x_max, y_min, y_max) with max > min, got {self.extent_m}")
+        if self.max_window_m < 4 * self.cell_m:
+            raise ValueError(f"max_window_m ({self.max_window_m}) must be at least 4 cells of cell_m ({self.cell_m})")
+        return self

@@ -1,0 +1,295 @@
+"""Background-subtraction vehicle detector for fixed cameras (the zero-weights default).
+
+Per frame: shrink to `work_width`, run OpenCV's MOG2 (or KNN) with shadow detection, drop the shadow
+label (127), clean the mask with an opening (noise) and a closing (holes, windows, split bodies), and take
+each external contour as one vehicle.  Optionally each blob's outline is refined at full resolution inside
+its box: the full-resolution frame is compared with the model's background image (upsampled) and
+shadow-coloured pixels (darker than the background by a similar ratio in every channel) are dropped,
+which recovers the outline's sub-`scale` detail the 3D-box builder's tangent lines need.
+
+The learning rate is set from the timestamps (a time constant in seconds, not a frame count), so dropped
+frames or another frame rate change nothing; during the warm-up it follows a running mean, seeding the
+background from the first frames, and no detections are returned.  A sudden global lighting change (most
+of the frame foreground at once) re-seeds the model instead of reporting one huge blob.
+"""
+
+from __future__ import annotations
+
+import math
+from collections.abc import Callable
+
+import cv2
+import numpy as np
+
+from service.detect.base import DetectorError, check_frame
+from service.types import VEHICLE_CLASSES, Detection
+
+SizeToClass = Callable[[np.ndarray, float], str]
+SETTLE_ABSORB_S = 1.5  # absorption time (s) right after the seeding
+
+
+def _shrink(frame: np.ndarray, ww: int, wh: int) -> np.ndarray:
+    """Downscale to (ww, wh): exact halvings by pixel averaging (OpenCV's fast path), then bilinear.
+
+    INTER_AREA straight from 1920 to 640 costs several times more than halving once and interpolating the
+    rest, for the same anti-aliasing where it matters (the noise and texture averaged by the halving).
+    """
+    img = frame
+    while img.shape[1] >= 2 * ww and img.shape[1] % 2 == 0 and img.shape[0] % 2 == 0:
+        img = cv2.resize(img, (img.shape[1] // 2, img.shape[0] // 2), interpolation=cv2.INTER_AREA)
+    if img.shape[1] != ww or img.shape[0] != wh:
+        img = cv2.resize(img, (ww, wh), interpolation=cv2.INTER_LINEAR)
+    return img
+
+
+class MotionDetector:
+    """Moving-blob detector.  All sizes are in full-resolution pixels unless named ``*_work``."""
+
+    def __init__(
+        self,
+        work_width: int = 640,
+        algorithm: str = "mog2",
+        absorb_s: float = 10.0,
+        settle_s: float = 3.0,
+        var_threshold: float = 16.0,
+        detect_shadows: bool = True,
+        shadow_threshold: float = 0.5,
+        warmup_s: float = 2.0,
+        max_seed_frames: int = 25,
+        min_area: float | None = None,
+        open_px: int = 3,
+        close_px: int = 0,
+        refine: bool = True,
+        refine_threshold: float | None = None,
+        background_every: int = 5,
+        relearn_fraction: float = 0.5,
+        size_to_class: SizeToClass | None = None,
+        default_class: str = "car",
+    ) -> None:
+        if algorithm not in ("mog2", "knn"):
+            raise DetectorError(f"motion algorithm must be 'mog2' or 'knn', got {algorithm!r}")
+        if work_width < 64:
+            raise DetectorError(f"work_width must be at least 64 pixels, got {work_width}")
+        if absorb_s <= 0 or warmup_s < 0 or settle_s < 0:
+            raise DetectorError(f"absorb_s must be > 0, warmup_s and settle_s >= 0, got {absorb_s}, {warmup_s}, {settle_s}")
+        if default_class not in VEHICLE_CLASSES:
+            raise DetectorError(f"default_class must be one of {VEHICLE_CLASSES}, got {default_class!r}")
+        self.work_width = int(work_width)
+        self.algorithm = algorithm
+        self.absorb_s = float(absorb_s)
+        self.settle_s = float(settle_s)
+        self.var_threshold = float(var_threshold)
+        self.detect_shadows = bool(detect_shadows)
+        self.shadow_threshold = float(shadow_threshold)
+        self.warmup_s = float(warmup_s)
+        self.max_seed_frames = max(1, int(max_seed_frames))
+        self.min_area = None if min_area is None else float(min_area)  # None: max(80, 2.5e-4 * frame area)
+        self.open_px = int(open_px)
+        self.close_px = int(close_px)
+        self.refine = bool(refine)
+        self.refine_threshold = None if refine_threshold is None else float(refine_threshold)  # None: from noise
+        self.background_every = max(1, int(background_every))
+        self.relearn_fraction = float(relearn_fraction)
+        self.size_to_class = size_to_class
+        self.default_class = default_class
+        self.reset()
+
+    def reset(self) -> None:
+        """Forget the background (e.g. after the camera moved)."""
+        if self.algorithm == "mog2":
+            sub = cv2.createBackgroundSubtractorMOG2(
+                history=500, varThreshold=self.var_threshold, detectShadows=self.detect_shadows
+            )
+            sub.setShadowThreshold(self.shadow_threshold)
+        else:
+            sub = cv2.createBackgroundSubtractorKNN(
+                history=500, dist2Threshold=400.0, detectShadows=self.detect_shadows
+            )
+            sub.setShadowThreshold(self.shadow_threshold)
+        self._sub = sub
+        self._t0: float | None = None
+        self._t_prev: float | None = None
+        self.noise_sigma = 2.0  # grey levels; measured at the end of the warm-up
+        self._samples: list[np.ndarray] = []  # work-resolution frames of the warm-up, for the median seed
+        self._frame_shape: tuple[int, int] | None = None
+        self._bg: np.ndarray | None = None
+        self._bg_age = 0
+        self.last_mask: np.ndarray | None = None  # the cleaned work-resolution mask, for debugging/annotation
+
+    # -- per-frame -------------------------------------------------------------------------------------
+
+    def _seed(self, small: np.ndarray, t: float) -> bool:
+        """Collect warm-up frames; at the end, seed the model with their per-pixel median.  True while warming.
+
+        A running mean would learn vehicles that pass during the warm-up into the background (ghosts that
+        then linger for `history_s`); the median of frames spread over the warm-up is the empty road as
+        long as no pixel is covered more than half the time.
+        """
+        if self._t0 is None:
+            self._t0 = t
+        if t - self._t0 < self.warmup_s:
+            self._samples.append(small)
+            if len(self._samples) > 2 * self.max_seed_frames:  # keep them spread over the whole warm-up
+                self._samples = self._samples[::2]
+            return True
+        if self._samples:
+            pick = np.linspace(0, len(self._samples) - 1, min(len(self._samples), self.max_seed_frames)).round()
+            stack = np.stack([self._samples[int(i)] for i in pick])
+            seed = np.median(stack, axis=0).astype(np.uint8) if len(stack) > 2 else stack[-1]
+            self._set_noise(stack)
+            for _ in range(1 if self.algorithm == "mog2" else 8):  # KNN keeps samples: give it several
+                self._sub.apply(seed, learningRate=1.0)
+            self._samples = []
+        return False
+
+    def _set_noise(self, stack: np.ndarray) -> None:
+        """Sensor noise from the warm-up frames; the model's variances start from it, not from a guess.
+
+        MOG2's default initial variance (15, i.e. 3.9 grey levels) is only slowly unlearnt at a 20 s time
+        constant, which hides vehicles whose colour is close to the road's; the median absolute temporal
+        difference is robust to the vehicles that pass meanwhile.
+        """
+        if len(stack) >= 2:
+            # 90th percentile of |frame difference| = 1.645 sqrt(2) sigma for Gaussian noise; the median is
+            # useless on compressed video, where most static pixels repeat exactly between frames
+            d = np.abs(np.diff(stack[:, ::2, ::2].astype(np.int16), axis=0))
+            self.noise_sigma = max(float(np.percentile(d, 90)) / (1.645 * math.sqrt(2.0)), 0.5)
+        if self.algorithm == "mog2":
+            var = self.noise_sigma**2
+            self._sub.setVarMin(max(4.0, var))  # OpenCV's default floor: compression flicker stays background
+            self._sub.setVarInit(max(6.0, 3.0 * var))
+
+    def _learning_rate(self, t: float) -> float:
+        """Per-frame rate from the time since the previous frame, such that an object standing still for
+        `absorb_s` seconds becomes background (MOG2 takes a new colour for background once the old one's
+        weight drops under its background ratio, 0.9).  Just after the seeding the absorption time is short
+        (`SETTLE_ABSORB_S` for `settle_s` seconds), so ghosts of vehicles the seed caught fade quickly.
+        """
+        dt = 0.04 if self._t_prev is None else min(max(t - self._t_prev, 1e-6), 1.0)
+        self._t_prev = t
+        settling = self._t0 is not None and t - self._t0 < self.warmup_s + self.settle_s
+        absorb = min(self.absorb_s, SETTLE_ABSORB_S) if settling else self.absorb_s
+        return 1.0 - 0.9 ** (dt / absorb)
+
+    def detect(self, frame: np.ndarray, t: float) -> list[Detection]:
+        frame = check_frame(frame)
+        H, W = frame.shape[:2]
+        if self._frame_shape is None:
+            self._frame_shape = (H, W)
+        elif self._frame_shape != (H, W):
+            raise DetectorError(
+                f"frame size changed from {self._frame_shape[1]}x{self._frame_shape[0]} to {W}x{H}; call reset()"
+            )
+        ww = min(self.work_width, W)
+        wh = max(8, int(round(H * ww / W)))
+        sx, sy = W / ww, H / wh
+        small = _shrink(frame, ww, wh)
+        rate = self._learning_rate(float(t))
+        if self._seed(small, float(t)):
+            return []
+        fg = self._sub.apply(small, learningRate=rate)
+        _, mask = cv2.threshold(fg, 200, 255, cv2.THRESH_BINARY)  # 127 = shadow, 255 = foreground
+        if cv2.countNonZero(mask) > self.relearn_fraction * mask.size:  # lighting jump: re-seed, report nothing
+            self._t0 = float(t)
+            self._samples = [small]
+            self._bg = None
+            return []
+        mask = self._clean(mask, ww)
+        self.last_mask = mask
+        contours, _ = cv2.findContours(mask, cv2.RETR_EXTERNAL, cv2.CHAIN_APPROX_SIMPLE)
+        min_area = self.min_area if self.min_area is not None else max(80.0, 2.5e-4 * W * H)
+        min_area_work = min_area / (sx * sy)
+        contours = [c for c in contours if cv2.contourArea(c) >= min_area_work]
+        if not contours:
+            return []
+        if self.refine and (self._bg is None or self._bg_age >= self.background_every):
+            self._bg = self._sub.getBackgroundImage()
+            self._bg_age = 0
+        self._bg_age += 1
+        out: list[Detection] = []
+        for c in contours:
+            det = self._refined(frame, small.shape, c, sx, sy) if self.refine and self._bg is not None else None
+            out.append(det if det is not None else self._coarse(c, sx, sy))
+        return out
+
+    # -- helpers ----------------------------------------------------------------------------------------
+
+    def _clean(self, mask: np.ndarray, ww: int) -> np.ndarray:
+        k_open = self.open_px
+        k_close = self.close_px if self.close_px > 0 else max(3, int(round(ww / 640 * 3)) | 1)
+        if k_open > 1:
+            mask = cv2.morphologyEx(
+                mask, cv2.MORPH_OPEN, cv2.getStructuringElement(cv2.MORPH_ELLIPSE, (k_open, k_open))
+            )
+        return cv2.morphologyEx(mask, cv2.MORPH_CLOSE, cv2.getStructuringElement(cv2.MORPH_ELLIPSE, (k_close, k_close)))
+
+    def _classify(self, box: np.ndarray, area: float) -> str:
+        if self.size_to_class is None:
+            return self.default_class
+        cls = self.size_to_class(box, area)
+        if cls not in VEHICLE_CLASSES:
+            raise DetectorError(f"size_to_class returned {cls!r}; expected one of {VEHICLE_CLASSES}")
+        return cls
+
+    def _make(self, contour: np.ndarray, area: float) -> Detection:
+        box = np.array([contour[:, 0].min(), contour[:, 1].min(), contour[:, 0].max(), contour[:, 1].max()])
+        hull_area = float(cv2.contourArea(cv2.convexHull(contour.astype(np.float32))))
+        score = float(np.clip(area / hull_area, 0.0, 1.0)) if hull_area > 0 else 0.0  # solidity: blobs, not noise
+        return Detection(box=box, score=score, cls=self._classify(box, area), contour=contour)
+
+    def _coarse(self, c: np.ndarray, sx: float, sy: float) -> Detection:
+        """Work-resolution contour scaled to full resolution (pixel centres map to pixel centres)."""
+        pts = c.reshape(-1, 2).astype(np.float64)
+        pts = (pts + 0.5) * np.array([sx, sy]) - 0.5
+        return self._make(pts, float(cv2.contourArea(c)) * sx * sy)
+
+    def _refined(
+        self, frame: np.ndarray, small_shape: tuple[int, ...], c: np.ndarray, sx: float, sy: float
+    ) -> Detection | None:
+        """Outline at full resolution inside the blob's (padded) box; None when refinement is not trustworthy."""
+        H, W = frame.shape[:2]
+        wh, ww = small_shape[:2]
+        bx, by, bw, bh = cv2.boundingRect(c)
+        pad = 2  # work pixels: the true edge lies within about one work pixel of the coarse one
+        x0w, y0w = max(bx - pad, 0), max(by - pad, 0)
+        x1w, y1w = min(bx + bw + pad, ww), min(by + bh + pad, wh)
+        X0, Y0 = int(math.floor(x0w * sx)), int(math.floor(y0w * sy))
+        X1, Y1 = min(int(math.ceil(x1w * sx)), W), min(int(math.ceil(y1w * sy)), H)
+        roi_w, roi_h = X1 - X0, Y1 - Y0
+        if roi_w < 4 or roi_h < 4:
+            return None
+        # this blob only (not a neighbour inside the padded box), dilated by one work pixel: the search zone
+        blob = np.zeros((y1w - y0w, x1w - x0w), np.uint8)
+        cv2.drawContours(blob, [c], -1, 255, -1, offset=(-x0w, -y0w))
+        zone_w = cv2.dilate(blob, np.ones((3, 3), np.uint8))
+        zone = cv2.resize(zone_w, (roi_w, roi_h), interpolation=cv2.INTER_NEAREST)
+        bg = cv2.resize(self._bg[y0w:y1w, x0w:x1w], (roi_w, roi_h), interpolation=cv2.INTER_LINEAR)
+        crop = frame[Y0:Y1, X0:X1]
+        d = cv2.split(cv2.absdiff(crop, bg))
+        thr = self.refine_threshold if self.refine_threshold is not None else max(10.0, 6.0 * self.noise_sigma)
+        fine = cv2.compare(cv2.max(cv2.max(d[0], d[1]), d[2]), thr, cv2.CMP_GT)
+        if self.detect_shadows:
+            # shadow: darker than the background by one ratio in all channels (the road's colour is kept)
+            r = cv2.split(cv2.divide(crop.astype(np.float32) + 1.0, bg.astype(np.float32) + 1.0))
+            rmin, rmax = cv2.min(cv2.min(r[0], r[1]), r[2]), cv2.max(cv2.max(r[0], r[1]), r[2])
+            shadow = cv2.compare(rmin, self.shadow_threshold * 0.8, cv2.CMP_GT)
+            shadow &= cv2.compare(rmax, 0.92, cv2.CMP_LT)
+            shadow &= cv2.compare(rmax - rmin, 0.12, cv2.CMP_LT)
+            fine &= ~shadow
+        fine &= zone
+        fine = fine.copy()
+        k = max(3, int(round(max(sx, sy))) | 1)
+        fine = cv2.morphologyEx(
+            fine, cv2.MORPH_CLOSE, cv2.getStructuringElement(cv2.MORPH_ELLIPSE, (2 * k + 1, 2 * k + 1))
+        )
+        fine = cv2.morphologyEx(fine, cv2.MORPH_OPEN, cv2.getStructuringElement(cv2.MORPH_ELLIPSE, (k, k)))
+        cs, _ = cv2.findContours(fine, cv2.RETR_EXTERNAL, cv2.CHAIN_APPROX_SIMPLE)
+        if not cs:
+            return None
+        best = max(cs, key=cv2.contourArea)
+        area = float(cv2.contourArea(best))
+        coarse_area = float(cv2.contourArea(c)) * sx * sy
+        if not (0.6 * coarse_area <= area <= 1.5 * coarse_area):
+            return None  # low contrast or a textured background fooled the full-resolution test: keep coarse
+        pts = best.reshape(-1, 2).astype(np.float64) + np.array([X0, Y0], dtype=np.float64)
+        return self._make(pts, area)

@@ -1,0 +1,459 @@
+"""`crashcast eval`: score `analyze` output against the synthetic world's exact truth.
+
+The paper's tables (distance, speed, position and speed prediction at 0.12 s and 0.24 s,
+vehicle recall) plus precision, crash detection rate, lead time, false alarms per hour and
+stopped-vehicle latency.  Matching follows the paper: per frame, estimated vehicles are
+paired with true ones by position (Hungarian, gated); a track belongs to the true vehicle it
+was paired with most often; a true vehicle is recalled when one track (one-to-one, Hungarian) was
+paired with it in at least half of its measurable period (fully visible and not tiny: the
+paper's "measurement area").
+"""
+
+from __future__ import annotations
+
+import json
+from collections import defaultdict
+from dataclasses import dataclass, field
+from pathlib import Path
+
+import numpy as np
+from scipy.optimize import linear_sum_assignment
+
+from service.calibration_file import load_calibration
+from service.geometry import road_distance, road_to_image
+from service.synth.truth import SceneTruth, load_truth
+
+MATCH_GATE_M = 2.5  # an estimate further than this from a true footprint centre is not that vehicle
+MIN_VISIBLE_FRAMES = 10  # true vehicles measurable for fewer frames are not counted in recall
+# The "measurement area" (the paper's lidar zone): a vehicle counts in frames where it is fully
+# visible and its silhouette is at least this fraction of the frame height tall and wide.
+MIN_BOX_FRAC = 0.025
+MIN_TRACK_FRAMES = 10  # shorter tracks are not counted in precision
+WARMUP_OBS = 5  # the paper leaves out predictions from tracks with a shorter history
+IOU_MIN = 0.5
+CRASH_WINDOW_S = 5.0  # crash alerts within this of a true contact belong to it
+STOPPED_LATENCY_S = 5.0
+CRASH_TYPES = ("crash_predicted", "crash_detected")
+
+
+@dataclass
+class SceneScore:
+    scene: str
+    duration_s: float
+    n_truth: int = 0
+    n_recalled: int = 0
+    n_tracks: int = 0
+    n_tracks_matched: int = 0
+    id_switches: int = 0
+    speed_err: list[float] = field(default_factory=list)  # km/h per matched frame
+    speed_err_last: list[float] = field(default_factory=list)  # paper: last smoothed speed vs mean truth speed
+    pos_err: list[float] = field(default_factory=list)
+    pred_err: dict[str, list[float]] = field(default_factory=lambda: defaultdict(list))
+    pred_speed_err: dict[str, list[float]] = field(default_factory=lambda: defaultdict(list))
+    dist_along: list[float] = field(default_factory=list)  # relative errors
+    dist_across: list[float] = field(default_factory=list)
+    dist_along_abs: list[float] = field(default_factory=list)
+    dist_across_abs: list[float] = field(default_factory=list)
+    crashes: list[dict] = field(default_factory=list)
+    stopped: list[dict] = field(default_factory=list)
+    false_crash_alerts: int = 0
+    danger_t: list[float] = field(default_factory=list)
+    danger_v: list[float] = field(default_factory=list)
+
+
+def _read_jsonl(path: Path) -> list[dict]:
+    if not path.exists():
+        raise ValueError(f"{path} is missing; expected the output folder of `crashcast analyze`")
+    return [json.loads(line) for line in path.read_text().splitlines() if line.strip()]
+
+
+def _truth_table(truth: SceneTruth) -> dict[int, dict[int, int]]:
+    """frame -> {vehicle id: index into its columnar lists}."""
+    table: dict[int, dict[int, int]] = defaultdict(dict)
+    for v in truth.vehicles:
+        for k, f in enumerate(v.frame):
+            table[f][v.id] = k
+    return table
+
+
+def _interp_truth(truth: SceneTruth) -> dict[int, tuple[np.ndarray, np.ndarray, np.ndarray]]:
+    return {
+        v.id: (np.asarray(v.t), np.column_stack([v.x_m, v.y_m]), np.asarray(v.speed_kmh))
+        for v in truth.vehicles
+        if len(v.t) >= 2
+    }
+
+
+def score_scene(truth_dir: str | Path, analyze_dir: str | Path) -> SceneScore:
+    truth_dir, analyze_dir = Path(truth_dir), Path(analyze_dir)
+    truth = load_truth(truth_dir)
+    states = _read_jsonl(analyze_dir / "states.jsonl")
+    alerts = _read_jsonl(analyze_dir / "alerts.jsonl")
+    sc = SceneScore(scene=truth.scene, duration_s=truth.duration_s)
+    table = _truth_table(truth)
+    by_id = {v.id: v for v in truth.vehicles}
+    series = _interp_truth(truth)
+
+    # --- per-frame position matching -------------------------------------------------------
+    pair_count: dict[tuple[int, int], int] = defaultdict(int)
+    track_frames: dict[int, list[int]] = defaultdict(list)
+    matches: list[tuple[int, dict, int, int]] = []  # (frame, est vehicle, truth id, truth index)
+    for st in states:
+        f = st["frame"]
+        if st.get("danger_max") is not None:
+            sc.danger_t.append(st["t"])
+            sc.danger_v.append(st["danger_max"])
+        est = st["vehicles"]
+        for e in est:
+            track_frames[e["id"]].append(f)
+        present = table.get(f, {})
+        if not est or not present:
+            continue
+        tids = list(present)
+        tp = np.array([[by_id[i].x_m[present[i]], by_id[i].y_m[present[i]]] for i in tids])
+        ep = np.array([[e["x_m"], e["y_m"]] for e in est])
+        d = np.linalg.norm(ep[:, None, :] - tp[None, :, :], axis=2)
+        r, c = linear_sum_assignment(np.where(d <= MATCH_GATE_M, d, 1e6))
+        for a, b in zip(r.tolist(), c.tolist(), strict=True):
+            if d[a, b] <= MATCH_GATE_M:
+                pair_count[(est[a]["id"], tids[b])] += 1
+                matches.append((f, est[a], tids[b], present[tids[b]]))
+
+    # --- tracks to vehicles (temporal IoU, Hungarian) ----------------------------------------
+    min_px = MIN_BOX_FRAC * truth.image_size[1]
+    visible = {
+        v.id: {
+            f
+            for f, ok, b in zip(v.frame, v.fully_visible, v.image_box, strict=True)
+            if ok and b[2] - b[0] >= min_px and b[3] - b[1] >= min_px
+        }
+        for v in truth.vehicles
+    }
+    counted = [vid for vid, fr in visible.items() if len(fr) >= MIN_VISIBLE_FRAMES]
+    tracks = [tid for tid, fr in track_frames.items() if len(fr) >= MIN_TRACK_FRAMES]
+    sc.n_truth = len(counted)
+    sc.n_tracks = len(tracks)
+    owner = {}
+    for (tid, vid), n in pair_count.items():
+        if n > owner.get(tid, (None, 0))[1]:
+            owner[tid] = (vid, n)
+    if counted and tracks:
+        # Coverage of the vehicle's measurable period by the frames the track was paired with it.
+        paired: dict[tuple[int, int], set[int]] = defaultdict(set)
+        for f, e, vid, _ in matches:
+            paired[(e["id"], vid)].add(f)
+        iou = np.zeros((len(tracks), len(counted)))
+        for a, tid in enumerate(tracks):
+            for b, vid in enumerate(counted):
+                fr = paired.get((tid, vid))
+                if fr:
+                    iou[a, b] = len(fr & visible[vid]) / len(visible[vid])
+        r, c = linear_sum_assignment(-iou)
+        ok = iou[r, c] >= IOU_MIN
+        sc.n_recalled = int(ok.sum())
+    sc.n_tracks_matched = sum(1 for tid in tracks if tid in owner)
+    vehicles_tracks: dict[int, set[int]] = defaultdict(set)
+    for tid, (vid, _) in owner.items():
+        if tid in tracks:
+            vehicles_tracks[vid].add(tid)
+    sc.id_switches = sum(len(s) - 1 for s in vehicles_tracks.values() if len(s) > 1)
+
+    # --- speed, position, prediction errors ---------------------------------------------------
+    seen: dict[int, int] = defaultdict(int)
+    last: dict[int, tuple[float, int]] = {}
+    for f, e, vid, k in matches:
+        tid = e["id"]
+        if owner.get(tid, (None,))[0] != vid:
+            continue
+        seen[tid] += 1
+        if seen[tid] <= WARMUP_OBS:
+            continue
+        v = by_id[vid]
+        sc.speed_err.append(abs(e["speed_kmh"] - v.speed_kmh[k]))
+        sc.pos_err.append(float(np.hypot(e["x_m"] - v.x_m[k], e["y_m"] - v.y_m[k])))
+        last[tid] = (e["speed_kmh"], vid)
+        ts, xy, spd = series[vid]
+        t_now = v.t[k]
+        for h, p in (e.get("pred") or {}).items():
+            tf = t_now + float(h)
+            if tf > ts[-1]:
+                continue
+            true = np.array([np.interp(tf, ts, xy[:, 0]), np.interp(tf, ts, xy[:, 1])])
+            sc.pred_err[h].append(float(np.linalg.norm(np.asarray(p) - true)))
+            sc.pred_speed_err[h].append(abs(e["speed_kmh"] - float(np.interp(tf, ts, spd))))
+    for speed, vid in last.values():
+        sc.speed_err_last.append(abs(speed - float(np.mean(by_id[vid].speed_kmh))))
+
+    # --- distance measurement with the calibration analyze used ------------------------------
+    _distances(sc, truth, truth_dir, analyze_dir)
+
+    # --- crashes, false alarms, stopped vehicles ----------------------------------------------
+    incidents: dict[str, dict] = {}
+    for a in alerts:
+        incidents.setdefault(a["id"], a)  # first report of each incident
+    crash_alerts = [a for a in incidents.values() if a["type"] in CRASH_TYPES]
+    used: set[str] = set()
+    for col in truth.collisions:
+        pair = set(col.vehicles)
+        mine = []
+        for a in crash_alerts:
+            mapped = {owner.get(v, (None,))[0] for v in a["vehicles"]}
+            near = np.hypot(a["location_m"][0] - col.location_m[0], a["location_m"][1] - col.location_m[1]) < 10.0
+            if abs(a["t"] - col.t) <= CRASH_WINDOW_S and (mapped & pair or near):
+                mine.append(a)
+                used.add(a["id"])
+        pred = [a["t"] for a in mine if a["type"] == "crash_predicted" and a["t"] <= col.t]
+        det = [a["t"] for a in mine if a["type"] == "crash_detected" and a["t"] >= col.t - 0.5]
+        sc.crashes.append(
+            {
+                "t": col.t,
+                "type": col.type,
+                "predicted": bool(pred),
+                "lead_time_s": (col.t - min(pred)) if pred else None,
+                "detected": bool(det),
+                "detect_delay_s": (min(det) - col.t) if det else None,
+            }
+        )
+    # Crash alerts about vehicles already stopped after a true crash are the same incident.
+    after = [c.t for c in truth.collisions]
+    sc.false_crash_alerts = sum(
+        1
+        for a in crash_alerts
+        if a["id"] not in used and not any(0 <= a["t"] - t0 <= 60.0 for t0 in after)
+    )
+    stopped_alerts = [a for a in incidents.values() if a["type"] == "stopped_vehicle"]
+    for s in truth.stopped:
+        hits = [
+            a["t"] - s.t_stop
+            for a in stopped_alerts
+            if a["t"] >= s.t_stop - 1.0
+            and (
+                owner.get(a["vehicles"][0], (None,))[0] == s.id
+                or np.hypot(a["location_m"][0] - s.location_m[0], a["location_m"][1] - s.location_m[1]) < 6.0
+            )
+        ]
+        sc.stopped.append({"id": s.id, "reason": s.reason, "latency_s": min(hits) if hits else None})
+    return sc
+
+
+def _distances(sc: SceneScore, truth: SceneTruth, truth_dir: Path, analyze_dir: Path) -> None:
+    """Table 1: distances between true road points, measured with the calibration analyze used."""
+    exact = load_calibration(truth_dir / "calibration.json")
+    sysfile = analyze_dir / "system.json"
+    used = json.loads(sysfile.read_text())["camera_calibration"] if sysfile.exists() else None
+    if used is None:
+        return
+    from service.calibration_file import calibration_from_dict
+
+    cal = calibration_from_dict(used)
+    rng = np.random.default_rng(0)
+    pts = np.array([[x, y] for v in truth.vehicles for x, y in zip(v.x_m[::10], v.y_m[::10], strict=True)])
+    if len(pts) < 4:
+        return
+    a, b = pts[rng.integers(0, len(pts), 2000)], pts[rng.integers(0, len(pts), 2000)]
+    d_true = np.linalg.norm(a - b, axis=1)
+    dx, dy = np.abs(a[:, 0] - b[:, 0]), np.abs(a[:, 1] - b[:, 1])
+    keep = d_true > 2.0
+    ia, ib = road_to_image(exact, a), road_to_image(exact, b)
+    inside = np.all((ia >= 0) & (ia < truth.image_size) & (ib >= 0) & (ib < truth.image_size), axis=1)
+    keep &= inside
+    d_est = road_distance(cal, np.hstack([ia, ib]))
+    keep &= np.isfinite(d_est)
+    err = np.abs(d_est - d_true)
+    along, across = keep & (dx > 3 * dy), keep & (dy > 3 * dx)
+    sc.dist_along = (err[along] / d_true[along]).tolist()
+    sc.dist_across = (err[across] / d_true[across]).tolist()
+    sc.dist_along_abs = err[along].tolist()
+    sc.dist_across_abs = err[across].tolist()
+
+
+def _stats(values: list[float]) -> dict[str, float | None]:
+    if not values:
+        return {"mean": None, "median": None, "n": 0}
+    a = np.asarray(values)
+    return {"mean": float(a.mean()), "median": float(np.median(a)), "p95": float(np.percentile(a, 95)), "n": int(a.size)}
+
+
+def summarise(scores: list[SceneScore]) -> dict:
+    def cat(name: str) -> list[float]:
+        return [x for s in scores for x in getattr(s, name)]
+
+    def cat_h(name: str, h: str) -> list[float]:
+        return [x for s in scores for x in getattr(s, name).get(h, [])]
+
+    n_truth = sum(s.n_truth for s in scores)
+    n_tracks = sum(s.n_tracks for s in scores)
+    crashes = [c for s in scores for c in s.crashes]
+    stopped = [x for s in scores for x in s.stopped]
+    steady = [s for s in scores if not s.crashes]
+    hours_steady = sum(s.duration_s for s in steady) / 3600.0
+    hours = sum(s.duration_s for s in scores) / 3600.0
+    leads = [c["lead_time_s"] for c in crashes if c["lead_time_s"] is not None]
+    return {
+        "scenes": [s.scene for s in scores],
+        "vehicle_recall": (sum(s.n_recalled for s in scores) / n_truth) if n_truth else None,
+        "precision": (sum(s.n_tracks_matched for s in scores) / n_tracks) if n_tracks else None,
+        "id_switches": sum(s.id_switches for s in scores),
+        "speed_abs_kmh": _stats(cat("speed_err")),
+        "speed_last_abs_kmh": _stats(cat("speed_err_last")),
+        "position_abs_m": _stats(cat("pos_err")),
+        "prediction_abs_m": {h: _stats(cat_h("pred_err", h)) for h in ("0.12", "0.24")},
+        "prediction_speed_abs_kmh": {h: _stats(cat_h("pred_speed_err", h)) for h in ("0.12", "0.24")},
+        "distance_rel_along": _stats(cat("dist_along")),
+        "distance_rel_across": _stats(cat("dist_across")),
+        "distance_abs_along_m": _stats(cat("dist_along_abs")),
+        "distance_abs_across_m": _stats(cat("dist_across_abs")),
+        "crashes": len(crashes),
+        "crashes_predicted": sum(c["predicted"] for c in crashes),
+        "crashes_detected": sum(c["detected"] for c in crashes),
+        "crash_lead_time_s": _stats(leads),
+        "min_lead_time_s": min(leads) if leads else None,
+        "false_crash_alerts": sum(s.false_crash_alerts for s in scores),
+        "false_crash_alerts_per_hour": (sum(s.false_crash_alerts for s in scores) / hours) if hours else None,
+        "false_crash_alerts_per_hour_steady": (sum(s.false_crash_alerts for s in steady) / hours_steady)
+        if hours_steady
+        else None,
+        "stopped_vehicles": len(stopped),
+        "stopped_reported_within_5s": sum(
+            1 for x in stopped if x["latency_s"] is not None and x["latency_s"] <= STOPPED_LATENCY_S
+        ),
+        "per_scene": [
+            {
+                "scene": s.scene,
+                "recall": s.n_recalled / s.n_truth if s.n_truth else None,
+                "precision": s.n_tracks_matched / s.n_tracks if s.n_tracks else None,
+                "speed_mean_kmh": _stats(s.speed_err)["mean"],
+                "pred012_mean_m": _stats(s.pred_err.get("0.12", []))["mean"],
+                "crashes": s.crashes,
+                "stopped": s.stopped,
+                "false_crash_alerts": s.false_crash_alerts,
+            }
+            for s in scores
+        ],
+    }
+
+
+def _fmt(v: float | None, pct: bool = False, nd: int = 3) -> str:
+    if v is None:
+        return "-"
+    return f"{100 * v:.2f} %" if pct else f"{v:.{nd}f}"
+
+
+def markdown_table(summary: dict) -> str:
+    s = summary
+    rows = [
+        ("Vehicle recall", _fmt(s["vehicle_recall"], True), "", "94.0 %"),
+        ("Precision", _fmt(s["precision"], True), "", "-"),
+        (
+            "Distance along the road, relative",
+            _fmt(s["distance_rel_along"]["mean"], True),
+            _fmt(s["distance_rel_along"]["median"], True),
+            "1.80 % / 1.42 %",
+        ),
+        (
+            "Distance across the road, relative",
+            _fmt(s["distance_rel_across"]["mean"], True),
+            _fmt(s["distance_rel_across"]["median"], True),
+            "2.06 % / 2.07 %",
+        ),
+        (
+            "Speed, per frame (km/h)",
+            _fmt(s["speed_abs_kmh"]["mean"]),
+            _fmt(s["speed_abs_kmh"]["median"]),
+            "-",
+        ),
+        (
+            "Speed at last appearance (km/h)",
+            _fmt(s["speed_last_abs_kmh"]["mean"]),
+            _fmt(s["speed_last_abs_kmh"]["median"]),
+            "2.77 / 1.86",
+        ),
+        ("Position (m)", _fmt(s["position_abs_m"]["mean"]), _fmt(s["position_abs_m"]["median"]), "-"),
+        (
+            "Position prediction +0.12 s (m)",
+            _fmt(s["prediction_abs_m"]["0.12"]["mean"]),
+            _fmt(s["prediction_abs_m"]["0.12"]["median"]),
+            "0.243 / 0.174",
+        ),
+        (
+            "Position prediction +0.24 s (m)",
+            _fmt(s["prediction_abs_m"]["0.24"]["mean"]),
+            _fmt(s["prediction_abs_m"]["0.24"]["median"]),
+            "0.356 / 0.326",
+        ),
+        (
+            "Speed prediction +0.12 s (km/h)",
+            _fmt(s["prediction_speed_abs_kmh"]["0.12"]["mean"]),
+            _fmt(s["prediction_speed_abs_kmh"]["0.12"]["median"]),
+            "2.53 / 1.84",
+        ),
+        (
+            "Speed prediction +0.24 s (km/h)",
+            _fmt(s["prediction_speed_abs_kmh"]["0.24"]["mean"]),
+            _fmt(s["prediction_speed_abs_kmh"]["0.24"]["median"]),
+            "3.01 / 2.50",
+        ),
+    ]
+    lines = ["| measure | mean | median | paper (mean / median) |", "|---|---|---|---|"]
+    lines += [f"| {a} | {b} | {c} | {d} |" for a, b, c, d in rows]
+    lines.append("")
+    lines.append(
+        f"Crashes: {s['crashes']}, predicted before contact {s['crashes_predicted']}, "
+        f"detected {s['crashes_detected']}; lead time min {_fmt(s['min_lead_time_s'], nd=2)} s, "
+        f"mean {_fmt(s['crash_lead_time_s']['mean'], nd=2)} s. "
+        f"False crash alerts: {s['false_crash_alerts']} "
+        f"({_fmt(s['false_crash_alerts_per_hour_steady'], nd=1)} per camera-hour on crash-free scenes). "
+        f"Stopped vehicles reported within 5 s: {s['stopped_reported_within_5s']}/{s['stopped_vehicles']}. "
+        f"Id switches: {s['id_switches']}."
+    )
+    return "\n".join(lines)
+
+
+def plots(scores: list[SceneScore], out_dir: str | Path) -> list[Path]:
+    import matplotlib
+
+    matplotlib.use("Agg")
+    import matplotlib.pyplot as plt
+
+    out = Path(out_dir)
+    out.mkdir(parents=True, exist_ok=True)
+    paths = []
+    err = [x for s in scores for x in s.speed_err]
+    fig, ax = plt.subplots(figsize=(6, 4))
+    ax.hist(err, bins=60, range=(0, max(3.0, float(np.percentile(err, 99))) if err else 3.0))
+    ax.set_xlabel("absolute speed error (km/h)")
+    ax.set_ylabel("vehicle-frames")
+    ax.set_title("Speed error, all scenes")
+    fig.tight_layout()
+    paths.append(out / "speed_error_hist.png")
+    fig.savefig(paths[-1], dpi=100)
+    plt.close(fig)
+    fig, axes = plt.subplots(len(scores), 1, figsize=(8, 1.4 * len(scores) + 0.6), sharex=False, squeeze=False)
+    for ax, s in zip(axes[:, 0], scores, strict=True):
+        ax.plot(s.danger_t, s.danger_v, lw=0.8)
+        for c in s.crashes:
+            ax.axvline(c["t"], color="r", ls="--", lw=1)
+        ax.set_ylim(0, 1.05)
+        ax.set_ylabel(s.scene, rotation=0, ha="right", fontsize=8)
+    axes[-1, 0].set_xlabel("time (s); red: true contact")
+    fig.suptitle("Peak danger-map value over time")
+    fig.tight_layout()
+    paths.append(out / "danger_over_time.png")
+    fig.savefig(paths[-1], dpi=100)
+    plt.close(fig)
+    return paths
+
+
+def scene_pairs(truth_root: Path, analyze_root: Path) -> list[tuple[Path, Path]]:
+    """A scene folder and its analyze folder, or a suite: sub-folders matched by name."""
+    if (truth_root / "truth.json").exists():
+        return [(truth_root, analyze_root)]
+    pairs = []
+    for sub in sorted(p for p in truth_root.iterdir() if (p / "truth.json").exists()):
+        if (analyze_root / sub.name / "states.jsonl").exists():
+            pairs.append((sub, analyze_root / sub.name))
+    if not pairs:
+        raise ValueError(
+            f"no scenes to score: {truth_root} holds no truth.json (nor sub-folders with one matched in {analyze_root})"
+        )
+    return pairs

@@ -1,0 +1,641 @@
+"""Alerts from the danger measures (DESIGN.md step 7): typed, one incident per pair, updated not repeated.
+
+`EventEngine.step(frame, t, batch, measures)` turns a frame's `FrameMeasures` (computed here when
+not given) into `service.schemas.Alert`s:
+
+- ``close_following``: time headway below ``headway_s`` (above ``headway_min_speed_kmh``), sustained;
+- ``conflict``: TTC at or below ``ttc_s`` or DRAC at or above ``drac_mps2`` (sustained), or PET at or
+  below ``pet_s`` for lane-change/crossing angles (PET of following traffic is just its headway);
+- ``crash_predicted``: the danger map reaches ``crash_danger`` within the horizon;
+- ``crash_detected``: footprints meet with a relative speed, then the impact signature (a speed drop
+  steeper than ``impact_decel_mps2`` or a vehicle stopping) follows within ``impact_window_s``, so
+  momentary box-noise overlaps between neighbours in adjacent lanes raise nothing;
+- ``stopped_vehicle``: slower than ``stopped_speed_kmh`` for ``stopped_min_s`` while vehicles pass
+  nearby (a live lane) and not merely queued behind another stopped vehicle;
+- ``speeding``: above the camera's limit plus tolerance, sustained.
+
+Pairs whose faster vehicle is slower than ``min_conflict_speed_kmh`` raise nothing (standing queues),
+nor do tracks younger than ``min_obs`` observations.  An incident keeps its ``id`` while its condition
+recurs within ``incident_close_s``; it is re-sent (``update`` + 1) only when its severity rises by
+``severity_step`` or every ``update_period_s``.  Conflicts are kept as SSAM-like records
+(`write_ssam_csv`), and every close call is added to the `HotspotMap`.
+"""
+
+from __future__ import annotations
+
+import csv
+import io
+import json
+import math
+from collections import deque
+from collections.abc import Iterable
+from dataclasses import dataclass, field
+from pathlib import Path
+
+import numpy as np
+
+from service.danger import DangerAnalyzer, FrameMeasures
+from service.danger_config import DangerConfig
+from service.safety import CONFLICT_TYPES, KMH, VehicleBatch, conflict_type
+from service.schemas import Alert
+
+CLOSE_CALL_TYPES = ("close_following", "conflict", "crash_predicted", "crash_detected")
+
+
+def _num(x: float) -> float | None:
+    """A measure for JSON: None where it is undefined (inf / nan)."""
+    x = float(x)
+    return x if math.isfinite(x) else None
+
+
+def _clip01(x: float) -> float:
+    return float(min(1.0, max(0.0, x))) if math.isfinite(x) else 0.0
+
+
+# --------------------------------------------------------------------------------------------
+# Hot spots
+# --------------------------------------------------------------------------------------------
+
+
+class HotspotMap:
+    """Close calls accumulated on a road grid (the paper's proactive safety check).
+
+    Sparse (a dict of cells), so an unbounded road costs nothing.
+    """
+
+    def __init__(self, cell_m: float = 2.0) -> None:
+        if not cell_m > 0:
+            raise ValueError(f"HotspotMap: cell_m must be positive, got {cell_m}")
+        self.cell_m = float(cell_m)
+        self._cells: dict[tuple[int, int], dict[str, float]] = {}
+
+    def add(self, xy: Iterable[float], kind: str = "close_call", severity: float = 1.0) -> None:
+        x, y = (float(v) for v in xy)
+        if not (math.isfinite(x) and math.isfinite(y)):
+            raise ValueError(f"HotspotMap.add: location must be finite metres, got {(x, y)}")
+        key = (math.floor(x / self.cell_m), math.floor(y / self.cell_m))
+        cell = self._cells.setdefault(key, {"count": 0.0, "severity": 0.0})
+        cell["count"] += 1
+        cell["severity"] += float(severity)
+        cell[kind] = cell.get(kind, 0.0) + 1
+
+    def __len__(self) -> int:
+        return len(self._cells)
+
+    def total(self) -> float:
+        return float(sum(c["count"] for c in self._cells.values()))
+
+    def _entry(self, key: tuple[int, int], cell: dict[str, float]) -> dict:
+        return {
+            "x_m": (key[0] + 0.5) * self.cell_m,
+            "y_m": (key[1] + 0.5) * self.cell_m,
+            **{k: (int(v) if k != "severity" else round(v, 4)) for k, v in cell.items()},
+        }
+
+    def top(self, k: int = 10) -> list[dict]:
+        """The ``k`` cells with most close calls (ties: higher summed severity first)."""
+        ranked = sorted(self._cells.items(), key=lambda kv: (-kv[1]["count"], -kv[1]["severity"], kv[0]))
+        return [self._entry(key, cell) for key, cell in ranked[: max(0, int(k))]]
+
+    def to_json(self) -> dict:
+        return {"cell_m": self.cell_m, "cells": [self._entry(k, c) for k, c in sorted(self._cells.items())]}
+
+    @classmethod
+    def from_json(cls, data: dict) -> HotspotMap:
+        hm = cls(float(data["cell_m"]))
+        for e in data.get("cells", []):
+            key = (math.floor(e["x_m"] / hm.cell_m), math.floor(e["y_m"] / hm.cell_m))
+            hm._cells[key] = {k: float(v) for k, v in e.items() if k not in ("x_m", "y_m")}
+        return hm
+
+    def to_array(self, extent: tuple[float, float, float, float]) -> np.ndarray:
+        """Counts on a dense grid [rows = y, cols = x] over ``extent`` (x0, x1, y0, y1), e.g. for a heat-map image."""
+        x0, x1, y0, y1 = extent
+        i0, j0 = math.floor(x0 / self.cell_m), math.floor(y0 / self.cell_m)
+        w = max(1, math.ceil(x1 / self.cell_m) - i0)
+        h = max(1, math.ceil(y1 / self.cell_m) - j0)
+        out = np.zeros((h, w))
+        for (ix, iy), cell in self._cells.items():
+            if 0 <= ix - i0 < w and 0 <= iy - j0 < h:
+                out[iy - j0, ix - i0] = cell["count"]
+        return out
+
+
+# --------------------------------------------------------------------------------------------
+# SSAM-like conflict records
+# --------------------------------------------------------------------------------------------
+
+SSAM_COLUMNS = (
+    "incident_id",
+    "t_start_s",
+    "t_end_s",
+    "t_min_ttc_s",
+    "vehicle_a",
+    "vehicle_b",
+    "ttc_s",
+    "pet_s",
+    "drac_mps2",
+    "max_speed_kmh",
+    "delta_v_kmh",
+    "angle_deg",
+    "conflict_type",
+    "x_m",
+    "y_m",
+)
+
+
+@dataclass
+class ConflictRecord:
+    """One conflict incident as SSAM reports it: extremes of the measures over its duration."""
+
+    incident_id: str
+    vehicles: tuple[int, int]
+    t_start: float
+    t_end: float
+    ttc_s: float = math.inf  # minimum
+    t_min_ttc: float | None = None
+    pet_s: float = math.inf  # minimum
+    drac_mps2: float = 0.0  # maximum
+    max_speed_kmh: float = 0.0
+    delta_v_kmh: float = 0.0  # at the minimum TTC (SSAM's DeltaS), else the largest seen
+    angle_deg: float = 0.0  # at the minimum TTC, else at the minimum PET
+    location: tuple[float, float] = (math.nan, math.nan)
+
+    def add(self, t: float, m: dict[str, float | None], location: tuple[float, float]) -> None:
+        self.t_end = t
+        ttc, pet, drac = m.get("ttc_s"), m.get("pet_s"), m.get("drac_mps2")
+        self.max_speed_kmh = max(self.max_speed_kmh, m.get("speed_kmh") or 0.0)
+        if ttc is not None and ttc < self.ttc_s:
+            self.ttc_s, self.t_min_ttc = ttc, t
+            self.delta_v_kmh = m.get("delta_v_kmh") or 0.0
+            self.angle_deg = m.get("angle_deg") or 0.0
+            self.location = location
+        elif self.t_min_ttc is None:
+            self.delta_v_kmh = max(self.delta_v_kmh, m.get("delta_v_kmh") or 0.0)
+        if pet is not None and pet < self.pet_s:
+            self.pet_s = pet
+            if self.t_min_ttc is None:
+                self.angle_deg = m.get("angle_deg") or 0.0
+                self.location = location
+        if drac is not None:
+            self.drac_mps2 = max(self.drac_mps2, drac)
+        if not math.isfinite(self.location[0]):
+            self.location = location
+
+    def conflict_type(self, cfg: DangerConfig | None = None) -> str:
+        return CONFLICT_TYPES[int(conflict_type(self.angle_deg, cfg))]
+
+    def row(self, cfg: DangerConfig | None = None) -> dict[str, object]:
+        def f(x: float | None, nd: int = 3) -> str:
+            return "" if x is None or not math.isfinite(x) else f"{x:.{nd}f}"
+
+        return {
+            "incident_id": self.incident_id,
+            "t_start_s": f(self.t_start),
+            "t_end_s": f(self.t_end),
+            "t_min_ttc_s": f(self.t_min_ttc),
+            "vehicle_a": self.vehicles[0],
+            "vehicle_b": self.vehicles[1],
+            "ttc_s": f(self.ttc_s),
+            "pet_s": f(self.pet_s),
+            "drac_mps2": f(self.drac_mps2 if self.drac_mps2 > 0 else None),
+            "max_speed_kmh": f(self.max_speed_kmh, 2),
+            "delta_v_kmh": f(self.delta_v_kmh, 2),
+            "angle_deg": f(self.angle_deg, 1),
+            "conflict_type": self.conflict_type(cfg),
+            "x_m": f(self.location[0], 2),
+            "y_m": f(self.location[1], 2),
+        }
+
+
+def ssam_csv(records: Iterable[ConflictRecord], cfg: DangerConfig | None = None) -> str:
+    """The conflict records as CSV text (columns `SSAM_COLUMNS`; undefined measures are empty)."""
+    buf = io.StringIO()
+    w = csv.DictWriter(buf, fieldnames=list(SSAM_COLUMNS), lineterminator="\n")
+    w.writeheader()
+    for r in sorted(records, key=lambda r: (r.t_start, r.incident_id)):
+        w.writerow(r.row(cfg))
+    return buf.getvalue()
+
+
+def write_ssam_csv(records: Iterable[ConflictRecord], path: str | Path, cfg: DangerConfig | None = None) -> Path:
+    path = Path(path)
+    path.write_text(ssam_csv(records, cfg))
+    return path
+
+
+# --------------------------------------------------------------------------------------------
+# Engine state
+# --------------------------------------------------------------------------------------------
+
+
+@dataclass
+class _Incident:
+    id: str
+    type: str
+    vehicles: tuple[int, ...]
+    first_t: float
+    last_t: float
+    last_emit_t: float
+    severity: float  # highest so far
+    emitted_severity: float
+    updates: int = 0
+
+
+@dataclass
+class _Vehicle:
+    """What the engine remembers of one track between frames."""
+
+    times: deque = field(default_factory=deque)
+    speeds: deque = field(default_factory=deque)
+    vel: np.ndarray | None = None  # this frame's velocity
+    prev_vel: np.ndarray | None = None  # previous frame's velocity
+    prev_speed: float | None = None  # previous frame's speed
+    heading: np.ndarray | None = None  # last heading while moving
+    last_seen: float = -math.inf
+    last_live: float = -math.inf  # last time vehicles passed it fast (its lane is live)
+    decel: float = 0.0  # speed drop rate over decel_window_s, m/s²
+
+    def push(self, t: float, speed: float, vel: np.ndarray, window: float) -> None:
+        self.prev_speed = self.speeds[-1] if self.speeds else None
+        self.prev_vel = self.vel
+        self.times.append(t)
+        self.speeds.append(speed)
+        self.last_seen = t
+        # Keep only the window; the speed drop rate is against its oldest sample (at least half of it back).
+        while len(self.times) > 1 and t - self.times[0] > window + 1e-9:
+            self.times.popleft()
+            self.speeds.popleft()
+        dt = t - self.times[0]
+        self.decel = (self.speeds[0] - speed) / dt if dt >= 0.5 * window else 0.0
+        self.vel = vel
+        if speed > 0.5:
+            self.heading = vel / speed
+
+
+@dataclass
+class _Contact:
+    first_t: float
+    last_t: float
+    dv_kmh: float  # relative speed at first contact (before the impact changes it)
+    speed_kmh: float  # faster vehicle at first contact
+    max_decel: float = 0.0
+    stopped: bool = False
+    fired: bool = False
+
+
+class _Sustain:
+    """Per-key timers: a condition active since when, tolerating lapses up to ``grace`` seconds."""
+
+    def __init__(self, grace: float) -> None:
+        self.grace = grace
+        self._on: dict[tuple, list[float]] = {}  # key -> [start, last]
+
+    def update(self, key: tuple, t: float) -> float:
+        """Mark ``key`` active at ``t``; returns how long it has been active."""
+        rec = self._on.get(key)
+        if rec is None or t - rec[1] > self.grace:
+            rec = [t, t]
+            self._on[key] = rec
+        rec[1] = t
+        return t - rec[0]
+
+    def prune(self, t: float) -> None:
+        self._on = {k: v for k, v in self._on.items() if t - v[1] <= self.grace}
+
+
+class EventEngine:
+    """Alert logic of one camera; feed it every frame in time order."""
+
+    def __init__(
+        self,
+        config: DangerConfig | None = None,
+        camera: str | None = None,
+        analyzer: DangerAnalyzer | None = None,
+    ) -> None:
+        self.cfg = config or DangerConfig()
+        self.camera = camera
+        self.analyzer = analyzer or DangerAnalyzer(self.cfg)
+        self.hotspots = HotspotMap(self.cfg.hotspot_cell_m)
+        self._vehicles: dict[int, _Vehicle] = {}
+        self._contacts: dict[tuple[int, int], _Contact] = {}
+        self._incidents: dict[tuple, _Incident] = {}
+        self._records: dict[str, ConflictRecord] = {}
+        self._timers = _Sustain(self.cfg.grace_s)
+        self._t_last = -math.inf
+
+    # ---------------------------------------------------------------------------- public API
+
+    def step(self, frame: int, t: float, batch: VehicleBatch, measures: FrameMeasures | None = None) -> list[Alert]:
+        """Alerts raised or updated by this frame (empty for most frames)."""
+        t = float(t)
+        if not math.isfinite(t) or t < self._t_last:
+            raise ValueError(f"EventEngine.step: t must be finite and non-decreasing, got {t} after {self._t_last}")
+        self._t_last = t
+        if measures is None:
+            measures = self.analyzer.update(frame, t, batch)
+        elif measures.pairs.gap.shape != (len(batch), len(batch)):
+            raise ValueError("EventEngine.step: measures do not belong to this batch (pair arrays of another size)")
+        cfg = self.cfg
+        out: list[Alert] = []
+        ids = batch.ids
+        n = len(batch)
+        index = {int(v): k for k, v in enumerate(ids.tolist())}
+        speed = batch.speed
+        valid = batch.n_obs >= cfg.min_obs
+        self._remember(t, batch)
+        pm = measures.pairs
+
+        if n >= 2:
+            iu, ju = np.triu_indices(n, k=1)
+            gate = valid[iu] & valid[ju] & (np.maximum(speed[iu], speed[ju]) >= cfg.min_conflict_speed_kmh / KMH)
+            # conflicts by TTC / DRAC (sustained)
+            ttc, drac = pm.ttc[iu, ju], pm.drac[iu, ju]
+            hit = gate & ((ttc <= cfg.ttc_s) | (np.nan_to_num(drac, nan=0.0) >= cfg.drac_mps2))
+            for i, j in zip(iu[hit].tolist(), ju[hit].tolist(), strict=True):
+                key = ("conflict", *sorted((int(ids[i]), int(ids[j]))))
+                if self._timers.update(key, t) >= cfg.conflict_sustain_s:
+                    m = self._pair_dict(batch, pm, i, j)
+                    self._conflict(out, frame, t, key, m, self._mid(batch, i, j))
+            # contacts (crash detection)
+            touch = gate & (pm.gap[iu, ju] <= cfg.contact_gap_m)
+            for i, j in zip(iu[touch].tolist(), ju[touch].tolist(), strict=True):
+                pair = tuple(sorted((int(ids[i]), int(ids[j]))))
+                if pair not in self._contacts:
+                    self._contacts[pair] = self._new_contact(t, batch, pm, i, j)
+                self._contacts[pair].last_t = t
+        # conflicts by PET (instantaneous: the measure already spans the two passages)
+        for ev in measures.pet:
+            i, j = index.get(ev.first), index.get(ev.second)
+            if i is None or j is None or ev.pet_s > cfg.pet_s or ev.angle_deg < cfg.rear_end_max_deg:
+                continue
+            if not (valid[i] and valid[j] and max(speed[i], speed[j]) >= cfg.min_conflict_speed_kmh / KMH):
+                continue
+            key = ("conflict", *sorted((ev.first, ev.second)))
+            m = self._pair_dict(batch, pm, i, j)
+            m["pet_s"] = ev.pet_s
+            m["angle_deg"] = ev.angle_deg
+            m["conflict_type_code"] = float(conflict_type(ev.angle_deg, cfg))
+            self._conflict(out, frame, t, key, m, ev.location)
+        self._crash_detected(out, frame, t, batch, pm, index)
+        self._close_following(out, frame, t, batch, pm, valid)
+        self._crash_predicted(out, frame, t, batch, pm, measures, index, valid)
+        self._stopped(out, frame, t, batch, valid)
+        self._speeding(out, frame, t, batch, valid)
+        self._expire(t)
+        return out
+
+    def conflict_records(self) -> list[ConflictRecord]:
+        return sorted(self._records.values(), key=lambda r: (r.t_start, r.incident_id))
+
+    def ssam_csv(self) -> str:
+        return ssam_csv(self._records.values(), self.cfg)
+
+    def write_ssam_csv(self, path: str | Path) -> Path:
+        return write_ssam_csv(self._records.values(), path, self.cfg)
+
+    def hotspots_json(self) -> str:
+        return json.dumps(self.hotspots.to_json())
+
+    # ---------------------------------------------------------------------------- helpers
+
+    def _remember(self, t: float, batch: VehicleBatch) -> None:
+        w = self.cfg.decel_window_s
+        for k, vid in enumerate(batch.ids.tolist()):
+            mem = self._vehicles.get(vid)
+            if mem is None:
+                mem = self._vehicles[vid] = _Vehicle()
+            mem.push(t, float(batch.speed[k]), batch.vel[k], w)
+
+    @staticmethod
+    def _mid(batch: VehicleBatch, i: int, j: int) -> tuple[float, float]:
+        p = 0.5 * (batch.pos[i] + batch.pos[j])
+        return float(p[0]), float(p[1])
+
+    def _pair_dict(self, batch: VehicleBatch, pm, i: int, j: int) -> dict[str, float | None]:
+        hw = min(pm.headway[i, j], pm.headway[j, i])
+        return {
+            "ttc_s": _num(pm.ttc[i, j]),
+            "pet_s": None,
+            "drac_mps2": _num(pm.drac[i, j]),
+            "headway_s": _num(hw),
+            "gap_m": float(pm.gap[i, j]),
+            "speed_kmh": float(max(batch.speed[i], batch.speed[j]) * KMH),
+            "delta_v_kmh": float(pm.delta_v[i, j] * KMH),
+            "closing_mps": float(pm.closing[i, j]),
+            "angle_deg": float(pm.angle[i, j]),
+            "conflict_type_code": float(conflict_type(pm.angle[i, j], self.cfg)),
+        }
+
+    def _emit(
+        self,
+        out: list[Alert],
+        key: tuple,
+        kind: str,
+        vehicles: tuple[int, ...],
+        frame: int,
+        t: float,
+        severity: float,
+        location: tuple[float, float],
+        measures: dict[str, float | None],
+    ) -> _Incident:
+        cfg = self.cfg
+        severity = _clip01(severity)
+        inc = self._incidents.get(key)
+        if inc is not None and t - inc.last_t > cfg.incident_close_s:
+            inc = None  # closed: a new incident with a new id
+        send = False
+        if inc is None:
+            prefix = f"{self.camera}:" if self.camera else ""
+            inc = _Incident(
+                id=f"{prefix}{kind}:{'-'.join(str(v) for v in vehicles)}:{frame}",
+                type=kind,
+                vehicles=vehicles,
+                first_t=t,
+                last_t=t,
+                last_emit_t=t,
+                severity=severity,
+                emitted_severity=severity,
+            )
+            self._incidents[key] = inc
+            send = True
+            if kind in CLOSE_CALL_TYPES:
+                self.hotspots.add(location, kind, severity)
+        else:
+            inc.last_t = t
+            inc.severity = max(inc.severity, severity)
+            period = cfg.update_period_s
+            if inc.severity >= inc.emitted_severity + cfg.severity_step - 1e-12 or (
+                period is not None and t - inc.last_emit_t >= period
+            ):
+                inc.updates += 1
+                send = True
+        if send:
+            inc.last_emit_t = t
+            inc.emitted_severity = inc.severity
+            out.append(
+                Alert(
+                    id=inc.id,
+                    type=kind,
+                    frame=int(frame),
+                    t=t,
+                    vehicles=list(vehicles),
+                    location_m=(float(location[0]), float(location[1])),
+                    severity=inc.severity,
+                    measures=measures,
+                    update=inc.updates,
+                    camera=self.camera,
+                )
+            )
+        return inc
+
+    # ---------------------------------------------------------------------------- alert types
+
+    def _conflict(self, out, frame, t, key, m, loc) -> None:
+        cfg = self.cfg
+        terms = [0.0]
+        if m.get("ttc_s") is not None:
+            terms.append(1.0 - m["ttc_s"] / cfg.ttc_s)
+        if m.get("pet_s") is not None:
+            terms.append(1.0 - m["pet_s"] / cfg.pet_s)
+        if m.get("drac_mps2") is not None:
+            terms.append(m["drac_mps2"] / cfg.max_decel_mps2)
+        inc = self._emit(out, key, "conflict", key[1:], frame, t, max(terms), loc, m)
+        rec = self._records.get(inc.id)
+        if rec is None:
+            rec = self._records[inc.id] = ConflictRecord(inc.id, key[1:], t, t)
+        rec.add(t, m, loc)
+
+    def _new_contact(self, t: float, batch: VehicleBatch, pm, i: int, j: int) -> _Contact:
+        dv = float(pm.delta_v[i, j])
+        a, b = self._vehicles.get(int(batch.ids[i])), self._vehicles.get(int(batch.ids[j]))
+        sp = max(batch.speed[i], batch.speed[j])
+        if a is not None and b is not None and a.prev_vel is not None and b.prev_vel is not None:
+            dv = max(dv, float(np.linalg.norm(a.prev_vel - b.prev_vel)))
+        # The velocities a frame before contact, before any impact shows in the filter.
+        for mem in (a, b):
+            if mem is not None and mem.prev_speed is not None:
+                sp = max(sp, mem.prev_speed)
+        return _Contact(first_t=t, last_t=t, dv_kmh=dv * KMH, speed_kmh=float(sp) * KMH)
+
+    def _crash_detected(self, out, frame, t, batch: VehicleBatch, pm, index: dict[int, int]) -> None:
+        cfg = self.cfg
+        for pair, c in list(self._contacts.items()):
+            if t - c.last_t > max(cfg.grace_s, cfg.incident_close_s if c.fired else 0.0):
+                del self._contacts[pair]
+                continue
+            i, j = index.get(pair[0]), index.get(pair[1])
+            if i is None or j is None:
+                continue
+            c.max_decel = max(c.max_decel, self._vehicles[pair[0]].decel, self._vehicles[pair[1]].decel)
+            slow = min(batch.speed[i], batch.speed[j]) * KMH <= cfg.stopped_speed_kmh
+            c.stopped = c.stopped or (slow and c.speed_kmh >= cfg.min_conflict_speed_kmh)
+            m = self._pair_dict(batch, pm, i, j)
+            m["delta_v_kmh"] = c.dv_kmh
+            m["impact_decel_mps2"] = c.max_decel
+            sev = 0.6 + 0.4 * _clip01(c.dv_kmh / 40.0)
+            key, loc = ("crash_detected", *pair), self._mid(batch, i, j)
+            if c.fired:
+                if c.last_t == t:  # still in contact: keep the incident alive
+                    self._emit(out, key, "crash_detected", pair, frame, t, sev, loc, m)
+                continue
+            if t - c.first_t > cfg.impact_window_s:
+                continue
+            if t - c.first_t + 1e-9 < cfg.contact_min_s or c.dv_kmh < cfg.min_impact_dv_kmh:
+                continue
+            if c.max_decel >= cfg.impact_decel_mps2 or c.stopped:
+                c.fired = True
+                self._emit(out, key, "crash_detected", pair, frame, t, sev, loc, m)
+
+    def _close_following(self, out, frame, t, batch: VehicleBatch, pm, valid: np.ndarray) -> None:
+        cfg = self.cfg
+        lead = pm.leader
+        for i in np.nonzero(lead >= 0)[0].tolist():
+            j = int(lead[i])
+            hw = pm.headway[i, j]
+            if not (valid[i] and valid[j] and hw < cfg.headway_s):
+                continue
+            key = ("close_following", int(batch.ids[i]), int(batch.ids[j]))
+            if self._timers.update(key, t) < cfg.close_following_sustain_s:
+                continue
+            m = self._pair_dict(batch, pm, i, j)
+            m["headway_s"] = float(hw)
+            sev = 1.0 - hw / cfg.headway_s
+            self._emit(out, key, "close_following", key[1:], frame, t, sev, self._mid(batch, i, j), m)
+
+    def _crash_predicted(self, out, frame, t, batch, pm, measures: FrameMeasures, index, valid) -> None:
+        cfg = self.cfg
+        for pr in measures.danger.predictions:
+            i, j = index.get(pr.pair[0]), index.get(pr.pair[1])
+            if i is None or j is None or not (valid[i] and valid[j]):
+                continue
+            if max(batch.speed[i], batch.speed[j]) * KMH < cfg.min_conflict_speed_kmh:
+                continue
+            key = ("crash_predicted", *pr.pair)
+            if self._timers.update(key, t) + 1e-9 < cfg.crash_predicted_sustain_s:
+                continue
+            m = self._pair_dict(batch, pm, i, j)
+            m["danger"] = pr.danger
+            m["horizon_s"] = pr.horizon_s
+            self._emit(out, key, "crash_predicted", pr.pair, frame, t, pr.danger, pr.location, m)
+
+    def _stopped(self, out, frame, t, batch: VehicleBatch, valid: np.ndarray) -> None:
+        cfg = self.cfg
+        kmh = batch.speed * KMH
+        stopped = np.nonzero(valid & (kmh <= cfg.stopped_speed_kmh))[0]
+        if len(stopped) == 0:
+            return
+        moving = np.nonzero(kmh >= cfg.live_speed_kmh)[0]
+        slowish = np.nonzero(kmh < cfg.live_speed_kmh)[0]
+        for i in stopped.tolist():
+            vid = int(batch.ids[i])
+            mem = self._vehicles[vid]
+            if len(moving) and np.min(np.linalg.norm(batch.pos[moving] - batch.pos[i], axis=1)) <= cfg.live_radius_m:
+                mem.last_live = t
+            if t - mem.last_live > cfg.live_window_s:
+                continue  # the whole road stands: a jam, not a breakdown
+            if self._queued(batch, i, slowish, mem):
+                continue
+            key = ("stopped_vehicle", vid)
+            dur = self._timers.update(key, t)
+            if dur + 1e-9 < cfg.stopped_min_s:
+                continue
+            m = {"speed_kmh": float(kmh[i]), "stopped_s": dur}
+            sev = 0.4 + 0.6 * _clip01(dur / 60.0)
+            loc = (float(batch.pos[i, 0]), float(batch.pos[i, 1]))
+            self._emit(out, key, "stopped_vehicle", (vid,), frame, t, sev, loc, m)
+
+    def _queued(self, batch: VehicleBatch, i: int, slowish: np.ndarray, mem: _Vehicle) -> bool:
+        """Whether another slow vehicle stands just ahead of ``i`` in its lane (then ``i`` waits in a queue)."""
+        others = slowish[slowish != i]
+        if len(others) == 0:
+            return False
+        d = mem.heading if mem.heading is not None else np.array([1.0, 0.0])
+        rel = batch.pos[others] - batch.pos[i]
+        lon = rel @ d
+        lat = np.abs(rel @ np.array([-d[1], d[0]]))
+        return bool(np.any((lon > 0) & (lon <= self.cfg.queue_gap_m) & (lat <= 1.5)))
+
+    def _speeding(self, out, frame, t, batch: VehicleBatch, valid: np.ndarray) -> None:
+        cfg = self.cfg
+        limit = cfg.speed_limit_kmh
+        if limit is None:
+            return
+        kmh = batch.speed * KMH
+        for i in np.nonzero(valid & (kmh > limit + cfg.speeding_tolerance_kmh))[0].tolist():
+            vid = int(batch.ids[i])
+            key = ("speeding", vid)
+            if self._timers.update(key, t) + 1e-9 < cfg.speeding_sustain_s:
+                continue
+            m = {"speed_kmh": float(kmh[i]), "limit_kmh": float(limit), "excess_kmh": float(kmh[i] - limit)}
+            sev = (kmh[i] - limit) / (0.5 * limit)
+            self._emit(out, key, "speeding", (vid,), frame, t, sev, (float(batch.pos[i, 0]), float(batch.pos[i, 1])), m)
+
+    def _expire(self, t: float) -> None:
+        cfg = self.cfg
+        self._timers.prune(t)
+        if len(self._incidents) > 64:
+            self._incidents = {k: v for k, v in self._incidents.items() if t - v.last_t <= cfg.incident_close_s}
+        old = [k for k, v in self._vehicles.items() if t - v.last_seen > cfg.incident_close_s]
+        for k in old:
+            del self._vehicles[k]

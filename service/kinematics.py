@@ -1,0 +1,864 @@
+"""Road-plane kinematics: position, velocity, acceleration and predictions with uncertainty.
+
+Everything is in metres and seconds on the road plane (x along the traffic, y across it, as
+``service.geometry.image_to_road`` returns them) and is driven by timestamps, so a dropped
+frame is simply a longer step.  All vehicles of a frame are processed in one vectorised call.
+
+Four models, chosen by ``KinematicsConfig.model`` (``bench/kinematics.py`` compares them on
+realistic noisy trajectories and on the synthetic world; ``"imm"`` wins and is the default):
+
+``"smooth"``  the paper's method (Yu et al., AVSS 2018): the position is the measured centre,
+    the raw speed is the finite difference of consecutive centres and the smoothed velocity is
+    ``v_s = δ v_s,prev + (1 - δ) v_r`` (``δ = 0.86`` per 1/25 s step; for other steps
+    ``δ**(dt / 0.04)`` so that the smoothing time constant stays the same in seconds).
+    Prediction is linear (zero acceleration).  Its covariance is empirical: the measurement
+    noise is estimated per vehicle from the one-step prediction residuals and propagated through
+    the smoother's own (closed-form) noise gain, plus the lag and drift that a white-noise
+    acceleration (the CV model's density) causes.
+``"cv"``      a constant-velocity Kalman filter, state ``(x, y, vx, vy)``, with continuous
+    white-noise acceleration whose spectral density follows Singer's model from the RMS
+    acceleration of road traffic and its manoeuvre time (``q = 2 σ_a² τ``), separately along
+    and across the road.
+``"ca"``      a constant-acceleration Kalman filter, state ``(x, y, vx, vy, ax, ay)``, with
+    white-noise jerk (``q = 2 σ_j² τ_j``).
+``"imm"``     interacting multiple models (Blom & Bar-Shalom): a quiet constant-velocity mode for
+    steady driving (RMS acceleration 0.25 m/s²) and a constant-acceleration mode for
+    manoeuvres (RMS jerk 5 m/s³: braking at 6-9 m/s² builds up in well under a second), with
+    Markov switching (10 s mean steady time, 2 s mean manoeuvre).  Steady traffic gets the
+    quiet filter's low speed noise, braking gets the CA filter's fast response, and the
+    prediction covariance is the moment-matched mixture of both.
+
+The Kalman models are robust to gross outliers (a merged or broken 3D box): an innovation
+whose Mahalanobis distance exceeds ``gate_chi2`` is down-weighted by inflating its
+measurement covariance, instead of dragging the state.
+"""
+
+from __future__ import annotations
+
+from collections.abc import Sequence
+from dataclasses import dataclass
+from typing import Literal
+
+import numpy as np
+
+__all__ = [
+    "KinematicsConfig",
+    "KinematicState",
+    "RoadKinematics",
+    "TrackEstimate",
+    "road_noise_std",
+    "smooth_track",
+]
+
+ModelName = Literal["cv", "ca", "smooth", "imm"]
+_MODELS = ("cv", "ca", "smooth", "imm")
+
+
+@dataclass
+class KinematicsConfig:
+    """Kinematics knobs; the defaults come from the physics of road traffic, not from a scene."""
+
+    model: ModelName = "imm"
+    delta: float = 0.86  # the paper's smoothing factor, per step of delta_ref_dt seconds
+    delta_ref_dt: float = 0.04  # the paper's step (25 fps)
+    measurement_std_m: float = 0.2  # position noise along the road (3D-box footprint centre), metres
+    measurement_std_across_m: float = 0.1  # position noise across the road, metres
+    accel_std_along: float = 0.7  # RMS acceleration of traffic along the road, m/s^2 (CV model)
+    accel_std_across: float = 0.4  # RMS lateral acceleration (lane changes), m/s^2
+    maneuver_time_s: float = 2.0  # correlation time of accelerations (Singer's tau), s
+    jerk_std_along: float = 1.5  # RMS jerk along the road, m/s^3 (CA model)
+    jerk_std_across: float = 1.0  # RMS lateral jerk, m/s^3
+    jerk_time_s: float = 0.5  # correlation time of jerk, s
+    imm_quiet_accel_std_along: float = 0.25  # IMM steady mode: RMS acceleration of cruising, m/s^2
+    imm_quiet_accel_std_across: float = 0.15
+    imm_jerk_std_along: float = 5.0  # IMM manoeuvre mode (CA): RMS jerk of braking/accelerating, m/s^3
+    imm_jerk_std_across: float = 2.0
+    imm_steady_time_s: float = 10.0  # mean time a vehicle drives steadily before a manoeuvre, s
+    imm_maneuver_time_s: float = 2.0  # mean duration of a manoeuvre, s
+    imm_prior_maneuver: float = 0.1  # probability that a new vehicle is manoeuvring
+    init_speed_std_along: float = 40.0  # prior on the speed of a new vehicle, m/s (any direction)
+    init_speed_std_across: float = 5.0
+    init_accel_std: float = 3.0  # prior on a new vehicle's acceleration, m/s^2 (CA model)
+    gate_chi2: float = 16.0  # innovations beyond this Mahalanobis^2 are down-weighted; inf disables
+    max_idle_s: float = 5.0  # vehicles not updated for longer than this are forgotten
+
+    def __post_init__(self) -> None:
+        if self.model not in _MODELS:
+            raise ValueError(f"KinematicsConfig.model must be one of {_MODELS}, got {self.model!r}")
+        if not 0.0 <= self.delta < 1.0:
+            raise ValueError(f"KinematicsConfig.delta must be in [0, 1), got {self.delta}")
+        positive = (
+            "delta_ref_dt",
+            "measurement_std_m",
+            "measurement_std_across_m",
+            "accel_std_along",
+            "accel_std_across",
+            "maneuver_time_s",
+            "jerk_std_along",
+            "jerk_std_across",
+            "jerk_time_s",
+            "imm_quiet_accel_std_along",
+            "imm_quiet_accel_std_across",
+            "imm_jerk_std_along",
+            "imm_jerk_std_across",
+            "imm_steady_time_s",
+            "imm_maneuver_time_s",
+            "init_speed_std_along",
+            "init_speed_std_across",
+            "init_accel_std",
+            "gate_chi2",
+            "max_idle_s",
+        )
+        for name in positive:
+            v = float(getattr(self, name))
+            if not v > 0 or np.isnan(v):
+                raise ValueError(f"KinematicsConfig.{name} must be > 0, got {getattr(self, name)!r}")
+        if not 0.0 < self.imm_prior_maneuver < 1.0:
+            raise ValueError(f"KinematicsConfig.imm_prior_maneuver must be in (0, 1), got {self.imm_prior_maneuver}")
+
+    @property
+    def order(self) -> int:
+        """Derivatives per axis in the state (2: position+velocity, 3: +acceleration)."""
+        return 3 if self.model in ("ca", "imm") else 2
+
+    def accel_density(self) -> np.ndarray:
+        """CV white-acceleration spectral density (along, across), m^2/s^3: Singer's q = 2 σ_a² τ."""
+        return 2.0 * np.array([self.accel_std_along, self.accel_std_across]) ** 2 * self.maneuver_time_s
+
+    def jerk_density(self) -> np.ndarray:
+        """CA white-jerk spectral density (along, across), m^2/s^5."""
+        return 2.0 * np.array([self.jerk_std_along, self.jerk_std_across]) ** 2 * self.jerk_time_s
+
+    def process_density(self) -> np.ndarray:
+        """White-noise spectral density per axis of the single Kalman model (cv, ca)."""
+        return self.jerk_density() if self.model == "ca" else self.accel_density()
+
+    def imm_densities(self) -> tuple[np.ndarray, np.ndarray]:
+        """(steady CV white-acceleration density, manoeuvre CA white-jerk density) of the IMM."""
+        quiet = 2.0 * np.array([self.imm_quiet_accel_std_along, self.imm_quiet_accel_std_across]) ** 2
+        quiet = quiet * self.maneuver_time_s
+        jerk = 2.0 * np.array([self.imm_jerk_std_along, self.imm_jerk_std_across]) ** 2 * self.jerk_time_s
+        return quiet, jerk
+
+    def measurement_var(self) -> np.ndarray:
+        return np.array([self.measurement_std_m, self.measurement_std_across_m]) ** 2
+
+
+@dataclass
+class KinematicState:
+    """States of N vehicles, in the order they were asked for."""
+
+    ids: np.ndarray  # (N,) int64
+    pos: np.ndarray  # (N, 2) metres
+    vel: np.ndarray  # (N, 2) m/s
+    acc: np.ndarray  # (N, 2) m/s^2 (zero for the models that assume none)
+    speed: np.ndarray  # (N,) m/s
+    pos_cov: np.ndarray  # (N, 2, 2) m^2
+    n_obs: np.ndarray  # (N,) observations so far (velocity is meaningless while n_obs < 2)
+    t: np.ndarray  # (N,) time of each vehicle's last observation, s
+
+    @property
+    def speed_kmh(self) -> np.ndarray:
+        return self.speed * 3.6
+
+
+@dataclass
+class TrackEstimate:
+    """Per-time-step estimates for one recorded track (``smooth_track``)."""
+
+    t: np.ndarray  # (T,)
+    pos: np.ndarray  # (T, 2)
+    vel: np.ndarray  # (T, 2)
+    acc: np.ndarray  # (T, 2)
+    speed: np.ndarray  # (T,)
+    pos_cov: np.ndarray  # (T, 2, 2)
+    vel_cov: np.ndarray  # (T, 2, 2)
+
+    @property
+    def speed_kmh(self) -> np.ndarray:
+        return self.speed * 3.6
+
+
+# ---------------------------------------------------------------------------- batched maths
+def _templates(order: int) -> tuple[np.ndarray, np.ndarray, np.ndarray, np.ndarray, np.ndarray]:
+    """Exponent and coefficient tables of F and Q for ``order`` derivatives per axis (cached)."""
+    if order in _TEMPLATES:
+        return _TEMPLATES[order]
+    k, S = order, 2 * order
+    fact = (1.0, 1.0, 2.0)
+    eF, cF = np.zeros((S, S)), np.zeros((S, S))
+    eQ, cQ, axis = np.zeros((S, S)), np.zeros((S, S)), np.full((S, S), -1)
+    for i in range(k):
+        for j in range(k):
+            for a in range(2):
+                r, c = 2 * i + a, 2 * j + a
+                eQ[r, c] = 2 * k - 1 - i - j
+                cQ[r, c] = 1.0 / (fact[k - 1 - i] * fact[k - 1 - j] * (2 * k - 1 - i - j))
+                axis[r, c] = a
+                if j >= i:
+                    eF[r, c], cF[r, c] = j - i, 1.0 / fact[j - i]
+    _TEMPLATES[order] = (eF, cF, eQ, cQ, axis)
+    return _TEMPLATES[order]
+
+
+_TEMPLATES: dict[int, tuple[np.ndarray, ...]] = {}
+
+
+def _full_mats(dt: np.ndarray, order: int, q: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+    """Transition F and white-noise covariance Q (M,S,S) for steps dt (M,), state (x, y, vx, vy[, ax, ay]).
+
+    Per axis, with k derivatives (0 = position): ``F[i, j] = dt^(j-i) / (j-i)!`` and
+    ``Q[i, j] = q dt^(2k-1-i-j) / ((k-1-i)! (k-1-j)! (2k-1-i-j))`` -- the exact discretisation of
+    white noise on the k-th derivative.  Built for the distinct steps only: in a frame nearly all
+    vehicles share the same step.
+    """
+    d = np.asarray(dt, dtype=float).reshape(-1)
+    u, inv = np.unique(d, return_inverse=True)
+    eF, cF, eQ, cQ, axis = _templates(order)
+    qm = np.where(axis >= 0, np.asarray(q, dtype=float)[np.maximum(axis, 0)], 0.0) * cQ
+    uu = u[:, None, None]
+    F = uu**eF * cF
+    Q = uu**eQ * qm
+    inv = inv.reshape(-1)
+    return F[inv], Q[inv]
+
+
+def _inv2(S: np.ndarray) -> np.ndarray:
+    """Inverse of a stack of 2x2 matrices (closed form: faster than np.linalg.inv for tiny ones)."""
+    a, b, c, d = S[..., 0, 0], S[..., 0, 1], S[..., 1, 0], S[..., 1, 1]
+    det = a * d - b * c
+    out = np.empty_like(S)
+    out[..., 0, 0], out[..., 0, 1], out[..., 1, 0], out[..., 1, 1] = d / det, -b / det, -c / det, a / det
+    return out
+
+
+def _sym(P: np.ndarray) -> np.ndarray:
+    return 0.5 * (P + np.swapaxes(P, -1, -2))
+
+
+def _cv_in_ca(dt: np.ndarray, q: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+    """CV model embedded in the CA state: acceleration is forced to zero (its rows are zero)."""
+    F4, Q4 = _full_mats(dt, 2, q)
+    m = F4.shape[0]
+    F = np.zeros((m, 6, 6))
+    Q = np.zeros((m, 6, 6))
+    F[:, :4, :4], Q[:, :4, :4] = F4, Q4
+    return F, Q
+
+
+def _model_mats(dt: np.ndarray, cfg: KinematicsConfig) -> tuple[np.ndarray, np.ndarray]:
+    """F, Q (M,S,S) of the single Kalman model (cv or ca)."""
+    return _full_mats(dt, cfg.order, cfg.process_density())
+
+
+def _kf_step(
+    x: np.ndarray,
+    P: np.ndarray,
+    F: np.ndarray,
+    Q: np.ndarray,
+    z: np.ndarray,
+    R: np.ndarray,
+    gate_chi2: float,
+) -> tuple[np.ndarray, np.ndarray, np.ndarray, np.ndarray, np.ndarray]:
+    """Predict with F, Q then update with position z, for a batch.
+
+    Returns x, P, x_pred, P_pred and the log-likelihood of each measurement (N,).
+    """
+    xp = np.einsum("nij,nj->ni", F, x)
+    Pp = _sym(F @ P @ np.swapaxes(F, -1, -2) + Q)
+    y = z - xp[:, :2]
+    S = Pp[:, :2, :2] + R
+    Si = _inv2(S)
+    d2 = np.einsum("ni,nij,nj->n", y, Si, y)
+    if np.isfinite(gate_chi2):
+        scale = np.maximum(1.0, d2 / gate_chi2)
+        if np.any(scale > 1.0):
+            # Inflate R so that the outlier sits on the gate: a Huber-like bounded influence.
+            S = Pp[:, :2, :2] + R * scale[:, None, None]
+            Si = _inv2(S)
+            d2 = np.einsum("ni,nij,nj->n", y, Si, y)
+    K = Pp[:, :, :2] @ Si
+    xn = xp + np.einsum("nij,nj->ni", K, y)
+    Pn = _sym(Pp - K @ S @ np.swapaxes(K, -1, -2))
+    det = S[:, 0, 0] * S[:, 1, 1] - S[:, 0, 1] * S[:, 1, 0]
+    loglik = -0.5 * (d2 + np.log(det)) - np.log(2 * np.pi)
+    return xn, Pn, xp, Pp, loglik
+
+
+def _smooth_noise_gains(delta_eff: np.ndarray, dt: np.ndarray) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+    """Closed-form noise gains of the paper's smoother for white position noise of unit variance.
+
+    With ``c_t = truth + n_t`` and ``v_s = EMA_δ((c_t - c_{t-1}) / dt)`` one finds
+    ``Var(v_s) = (1-δ)² / dt² · 2 / (1+δ)``, ``Cov(n_t, v_s) = (1-δ) / dt`` and, for the
+    one-step residual ``e_t = c_t - c_{t-1} - dt·v_s,t-1``, ``Var(e) = 1 + (2-δ)² + (1-δ)⁴/(1-δ²)``.
+    """
+    d = delta_eff
+    var_v = (1 - d) ** 2 / dt**2 * 2 / (1 + d)
+    cov_pv = (1 - d) / dt
+    var_e = 1 + (2 - d) ** 2 + (1 - d) ** 4 / (1 - d**2)
+    return var_v, cov_pv, var_e
+
+
+# ---------------------------------------------------------------------------- the estimator
+class RoadKinematics:
+    """Kinematic state of every vehicle of one camera, updated one frame at a time."""
+
+    def __init__(self, config: KinematicsConfig | None = None) -> None:
+        self.config = config or KinematicsConfig()
+        c = self.config
+        self._S = 2 * c.order
+        self._slot: dict[int, int] = {}
+        self._free: list[int] = []
+        cap = 16
+        self._x = np.zeros((cap, self._S))
+        self._P = np.zeros((cap, self._S, self._S))
+        self._t = np.zeros(cap)
+        self._n = np.zeros(cap, dtype=np.int64)
+        self._dt = np.full(cap, c.delta_ref_dt)  # last step (smooth model's covariance needs it)
+        self._emp = np.zeros((cap, 2, 2))  # smooth model: empirical measurement covariance
+        self._imm = c.model == "imm"
+        if self._imm:  # per-mode states (0: steady CV, 1: manoeuvre CA) and mode probabilities
+            self._xm = np.zeros((cap, 2, 6))
+            self._Pm = np.zeros((cap, 2, 6, 6))
+            self._mu = np.zeros((cap, 2))
+        self._t_now: float | None = None
+        self._last_ids = np.zeros(0, dtype=np.int64)
+
+    # ------------------------------------------------------------------ public
+    @property
+    def ids(self) -> np.ndarray:
+        """Ids of every vehicle currently known."""
+        return np.array(sorted(self._slot), dtype=np.int64)
+
+    @property
+    def last_ids(self) -> np.ndarray:
+        """Ids passed to the most recent ``update``."""
+        return self._last_ids.copy()
+
+    def update(
+        self,
+        ids: np.ndarray | Sequence[int],
+        t: float,
+        xy: np.ndarray,
+        meas_std: np.ndarray | None = None,
+    ) -> KinematicState:
+        """Add one frame's road positions ``xy`` (N,2) m of vehicles ``ids`` (N,) seen at time ``t`` s.
+
+        ``meas_std`` optionally gives each measurement's noise, (N,) along-road std or (N,2)
+        along/across, in metres (e.g. larger far from the camera, where a pixel covers more
+        road); by default the configured stds apply.  Returns the states of ``ids``, same order.
+        """
+        ids_a, xy_a, t = self._check_update(ids, t, xy)
+        R = self._meas_cov(meas_std, len(ids_a))
+        self._t_now = t if self._t_now is None else max(self._t_now, t)
+        self._expire(t)
+        slots, new = self._slots_for(ids_a)
+        old = ~new
+        if np.any(new):
+            self._init(slots[new], xy_a[new], R[new], t)
+        if np.any(old):
+            so = slots[old]
+            dt = t - self._t[so]
+            if np.any(dt <= 0):
+                bad = ids_a[old][dt <= 0]
+                raise ValueError(
+                    f"RoadKinematics.update: time t={t} is not after the last observation of vehicle(s) "
+                    f"{bad.tolist()}; observations of a vehicle must have increasing timestamps"
+                )
+            if self.config.model == "smooth":
+                self._smooth_step(so, dt, xy_a[old])
+            else:
+                second = self._n[so] == 1
+                if np.any(second):
+                    self._two_point_init(so[second], dt[second], xy_a[old][second], R[old][second])
+                rest = ~second
+                if np.any(rest):
+                    sr = so[rest]
+                    if self._imm:
+                        self._imm_step(sr, dt[rest], xy_a[old][rest], R[old][rest])
+                    else:
+                        F, Q = _model_mats(dt[rest], self.config)
+                        xn, Pn, *_ = _kf_step(
+                            self._x[sr], self._P[sr], F, Q, xy_a[old][rest], R[old][rest], self.config.gate_chi2
+                        )
+                        self._x[sr], self._P[sr] = xn, Pn
+            self._t[so] = t
+            self._dt[so] = dt
+            self._n[so] += 1
+        self._last_ids = ids_a
+        return self._state(slots, ids_a)
+
+    def state(self, ids: np.ndarray | Sequence[int] | None = None) -> KinematicState:
+        """Current states (as of each vehicle's last observation) of ``ids`` (default: last updated)."""
+        ids_a = self._last_ids if ids is None else self._check_ids(ids)
+        return self._state(self._lookup(ids_a), ids_a)
+
+    def predict(
+        self, horizons: Sequence[float] | np.ndarray, ids: np.ndarray | Sequence[int] | None = None
+    ) -> tuple[np.ndarray, np.ndarray]:
+        """Predicted centre mean (N,H,2) and covariance (N,H,2,2) at ``t_now + h`` for each horizon h.
+
+        ``t_now`` is the time of the latest update; a vehicle last seen earlier (coasting) is
+        predicted over the longer interval from its own last observation.
+        """
+        h = np.asarray(horizons, dtype=float).reshape(-1)
+        if h.size == 0 or not np.all(np.isfinite(h)) or np.any(h < 0):
+            raise ValueError(f"RoadKinematics.predict: horizons must be finite seconds >= 0, got {horizons!r}")
+        ids_a = self._last_ids if ids is None else self._check_ids(ids)
+        slots = self._lookup(ids_a)
+        n, nh = slots.size, h.size
+        if n == 0:
+            return np.zeros((0, nh, 2)), np.zeros((0, nh, 2, 2))
+        t_now = self._t_now if self._t_now is not None else 0.0
+        he = (t_now - self._t[slots])[:, None] + h[None, :]  # (N,H) effective horizons
+        if self.config.model == "smooth":
+            return self._smooth_predict(slots, he)
+        if not self._imm:
+            F, Q = _model_mats(he.reshape(-1), self.config)
+            return self._gauss_predict(self._x[slots], self._P[slots], F, Q, n, nh)
+        # IMM: moment-matched mixture of the two modes' predictions (mode probabilities held).
+        quiet, jerk = self.config.imm_densities()
+        first = self._n[slots] < 2  # one observation: the combined prior is the whole story
+        means, covs = [], []
+        for j, mats in enumerate((_cv_in_ca(he.reshape(-1), quiet), _full_mats(he.reshape(-1), 3, jerk))):
+            xj = np.where(first[:, None], self._x[slots], self._xm[slots, j])
+            Pj = np.where(first[:, None, None], self._P[slots], self._Pm[slots, j])
+            m_j, c_j = self._gauss_predict(xj, Pj, *mats, n, nh)
+            means.append(m_j)
+            covs.append(c_j)
+        mu = np.where(first[:, None], np.array([1.0, 0.0]), self._mu[slots])[:, None, :, None]  # (N,1,2,1)
+        M = np.stack(means, 2)  # (N,H,2modes,2)
+        mean = (mu * M).sum(2)
+        d = M - mean[:, :, None, :]
+        cov = (mu[..., None] * (np.stack(covs, 2) + d[..., :, None] * d[..., None, :])).sum(2)
+        return mean, _sym(cov)
+
+    def _predict_full(self, slots: np.ndarray, he: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+        """Full-state prediction (N,S), (N,S,S) of Kalman-model vehicles over horizons he (N,)."""
+        if self.config.model == "smooth":
+            raise ValueError("full-state prediction needs a Kalman model (cv, ca or imm)")
+        if not self._imm:
+            F, Q = _model_mats(he, self.config)
+            x = np.einsum("nij,nj->ni", F, self._x[slots])
+            return x, _sym(F @ self._P[slots] @ np.swapaxes(F, -1, -2) + Q)
+        quiet, jerk = self.config.imm_densities()
+        first = self._n[slots] < 2
+        mu = np.where(first[:, None], np.array([1.0, 0.0]), self._mu[slots])
+        xs, Ps = [], []
+        for j, (F, Q) in enumerate((_cv_in_ca(he, quiet), _full_mats(he, 3, jerk))):
+            xj = np.where(first[:, None], self._x[slots], self._xm[slots, j])
+            Pj = np.where(first[:, None, None], self._P[slots], self._Pm[slots, j])
+            xs.append(np.einsum("nij,nj->ni", F, xj))
+            Ps.append(F @ Pj @ np.swapaxes(F, -1, -2) + Q)
+        X, PP = np.stack(xs, 1), np.stack(Ps, 1)
+        x = np.einsum("nj,njs->ns", mu, X)
+        d = X - x[:, None, :]
+        return x, _sym(np.einsum("nj,njst->nst", mu, PP + d[..., :, None] * d[..., None, :]))
+
+    @staticmethod
+    def _gauss_predict(
+        x: np.ndarray, P: np.ndarray, F: np.ndarray, Q: np.ndarray, n: int, nh: int
+    ) -> tuple[np.ndarray, np.ndarray]:
+        S = x.shape[1]
+        Fp = F.reshape(n, nh, S, S)[:, :, :2, :]
+        Qp = Q.reshape(n, nh, S, S)[:, :, :2, :2]
+        mean = np.einsum("nhij,nj->nhi", Fp, x)
+        cov = _sym(Fp @ P[:, None] @ np.swapaxes(Fp, -1, -2) + Qp)
+        return mean, cov
+
+    def forget(self, ids: np.ndarray | Sequence[int] | int) -> None:
+        """Drop vehicles (e.g. tracks the tracker has ended).  Unknown ids are ignored."""
+        for i in np.atleast_1d(np.asarray(ids, dtype=np.int64)).tolist():
+            s = self._slot.pop(int(i), None)
+            if s is not None:
+                self._free.append(s)
+        keep = np.array([i in self._slot for i in self._last_ids.tolist()], dtype=bool)
+        self._last_ids = self._last_ids[keep] if keep.size else self._last_ids
+
+    # ------------------------------------------------------------------ internals
+    def _check_ids(self, ids: np.ndarray | Sequence[int]) -> np.ndarray:
+        a = np.asarray(ids)
+        if a.ndim != 1 or (a.size and not np.issubdtype(a.dtype, np.integer)):
+            raise ValueError(f"RoadKinematics: ids must be a 1-D array of integers, got shape {a.shape} {a.dtype}")
+        return a.astype(np.int64)
+
+    def _check_update(self, ids, t, xy) -> tuple[np.ndarray, np.ndarray, float]:
+        ids_a = self._check_ids(ids)
+        xy_a = np.asarray(xy, dtype=float)
+        if xy_a.shape != (ids_a.size, 2):
+            raise ValueError(
+                f"RoadKinematics.update: xy must have shape (N, 2) = ({ids_a.size}, 2) for {ids_a.size} ids, "
+                f"got {xy_a.shape}"
+            )
+        if not np.all(np.isfinite(xy_a)):
+            bad = ids_a[~np.all(np.isfinite(xy_a), axis=1)]
+            raise ValueError(
+                f"RoadKinematics.update: positions must be finite metres; vehicle(s) {bad.tolist()} have NaN/inf "
+                "(a point above the horizon?)"
+            )
+        if np.unique(ids_a).size != ids_a.size:
+            raise ValueError(f"RoadKinematics.update: ids must be unique within a frame, got {ids_a.tolist()}")
+        t = float(t)
+        if not np.isfinite(t):
+            raise ValueError(f"RoadKinematics.update: t must be a finite time in seconds, got {t}")
+        return ids_a, xy_a, t
+
+    def _meas_cov(self, meas_std: np.ndarray | None, n: int) -> np.ndarray:
+        if meas_std is None:
+            var = np.broadcast_to(self.config.measurement_var(), (n, 2))
+        else:
+            s = np.asarray(meas_std, dtype=float)
+            if s.shape == (n,):
+                ratio = self.config.measurement_std_across_m / self.config.measurement_std_m
+                s = np.stack([s, s * ratio], axis=1)
+            if s.shape != (n, 2) or not np.all(np.isfinite(s)) or np.any(s <= 0):
+                raise ValueError(
+                    f"RoadKinematics.update: meas_std must be positive metres of shape ({n},) or ({n}, 2), "
+                    f"got shape {s.shape}"
+                )
+            var = s**2
+        R = np.zeros((n, 2, 2))
+        R[:, 0, 0], R[:, 1, 1] = var[:, 0], var[:, 1]
+        return R
+
+    def _expire(self, t: float) -> None:
+        if not self._slot:
+            return
+        known = np.fromiter(self._slot.keys(), dtype=np.int64, count=len(self._slot))
+        slots = np.fromiter(self._slot.values(), dtype=np.int64, count=len(self._slot))
+        stale = known[t - self._t[slots] > self.config.max_idle_s]
+        if stale.size:
+            self.forget(stale)
+
+    def _grow(self, need: int) -> None:
+        cap = self._x.shape[0]
+        if need <= cap:
+            return
+        new = max(need, 2 * cap)
+        pad = new - cap
+        self._x = np.concatenate([self._x, np.zeros((pad, self._S))])
+        self._P = np.concatenate([self._P, np.zeros((pad, self._S, self._S))])
+        self._t = np.concatenate([self._t, np.zeros(pad)])
+        self._n = np.concatenate([self._n, np.zeros(pad, dtype=np.int64)])
+        self._dt = np.concatenate([self._dt, np.full(pad, self.config.delta_ref_dt)])
+        self._emp = np.concatenate([self._emp, np.zeros((pad, 2, 2))])
+        if self._imm:
+            self._xm = np.concatenate([self._xm, np.zeros((pad, 2, 6))])
+            self._Pm = np.concatenate([self._Pm, np.zeros((pad, 2, 6, 6))])
+            self._mu = np.concatenate([self._mu, np.zeros((pad, 2))])
+
+    def _slots_for(self, ids: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+        slots = np.empty(ids.size, dtype=np.int64)
+        new = np.zeros(ids.size, dtype=bool)
+        for k, i in enumerate(ids.tolist()):
+            s = self._slot.get(i)
+            if s is None:
+                if not self._free:
+                    cap = self._x.shape[0]
+                    self._grow(cap + 1)
+                    self._free.extend(range(self._x.shape[0] - 1, cap - 1, -1))
+                s = self._free.pop()
+                self._slot[i] = s
+                new[k] = True
+            slots[k] = s
+        return slots, new
+
+    def _lookup(self, ids: np.ndarray) -> np.ndarray:
+        try:
+            return np.array([self._slot[i] for i in ids.tolist()], dtype=np.int64)
+        except KeyError as e:
+            raise KeyError(f"RoadKinematics: unknown vehicle id {e.args[0]} (never updated, or forgotten)") from None
+
+    def _init(self, slots: np.ndarray, xy: np.ndarray, R: np.ndarray, t: float) -> None:
+        c = self.config
+        self._x[slots] = 0.0
+        self._x[slots, :2] = xy
+        P = np.zeros((slots.size, self._S, self._S))
+        P[:, :2, :2] = R
+        P[:, 2, 2], P[:, 3, 3] = c.init_speed_std_along**2, c.init_speed_std_across**2
+        if self._S == 6:
+            P[:, 4, 4] = P[:, 5, 5] = c.init_accel_std**2
+        self._P[slots] = P
+        self._t[slots] = t
+        self._n[slots] = 1
+        self._dt[slots] = c.delta_ref_dt
+        self._emp[slots] = R
+
+    def _two_point_init(self, slots: np.ndarray, dt: np.ndarray, z: np.ndarray, R: np.ndarray) -> None:
+        """Second observation of a Kalman-model vehicle: velocity from the two points.
+
+        Exact on exact data (no bias from the speed prior), with the covariance of a finite
+        difference; acceleration (CA) keeps its zero-mean prior.
+        """
+        R0 = self._P[slots, :2, :2]  # the first observation's noise, stored at birth
+        d = dt[:, None, None]
+        P = np.zeros((slots.size, self._S, self._S))
+        P[:, :2, :2] = R
+        P[:, :2, 2:4] = P[:, 2:4, :2] = R / d
+        P[:, 2:4, 2:4] = (R + R0) / d**2
+        if self._S == 6:
+            P[:, 4, 4] = P[:, 5, 5] = self.config.init_accel_std**2
+        x = np.zeros((slots.size, self._S))
+        x[:, :2] = z
+        x[:, 2:4] = (z - self._x[slots, :2]) / dt[:, None]
+        self._x[slots], self._P[slots] = x, P
+        if self._imm:
+            self._xm[slots] = x[:, None, :]
+            P0 = P.copy()
+            P0[:, 4:, :] = 0.0
+            P0[:, :, 4:] = 0.0
+            self._Pm[slots] = np.stack([P0, P], 1)
+            pm = self.config.imm_prior_maneuver
+            self._mu[slots] = [1.0 - pm, pm]
+
+    def _imm_step(self, slots: np.ndarray, dt: np.ndarray, z: np.ndarray, R: np.ndarray) -> None:
+        """One interacting-multiple-model cycle (mixing, two Kalman steps, mode update, merge)."""
+        c = self.config
+        n = slots.size
+        stay0 = np.exp(-dt / c.imm_steady_time_s)
+        stay1 = np.exp(-dt / c.imm_maneuver_time_s)
+        Pi = np.empty((n, 2, 2))  # Pi[i, j] = P(mode j now | mode i before)
+        Pi[:, 0, 0], Pi[:, 0, 1], Pi[:, 1, 0], Pi[:, 1, 1] = stay0, 1 - stay0, 1 - stay1, stay1
+        mu = self._mu[slots]
+        xm = self._xm[slots]
+        Pm = self._Pm[slots]
+        cbar = np.einsum("ni,nij->nj", mu, Pi)
+        w = mu[:, :, None] * Pi / cbar[:, None, :]  # mixing weights mu_{i|j}
+        x0 = np.einsum("nij,nis->njs", w, xm)
+        d = xm[:, :, None, :] - x0[:, None, :, :]  # (n, i, j, S)
+        P0 = np.einsum("nij,nist->njst", w, Pm) + np.einsum("nij,nijs,nijt->njst", w, d, d)
+        quiet, jerk = c.imm_densities()
+        xs, Ps, ll = [], [], []
+        for j, (F, Q) in enumerate((_cv_in_ca(dt, quiet), _full_mats(dt, 3, jerk))):
+            xn, Pn, _, _, lj = _kf_step(x0[:, j], P0[:, j], F, Q, z, R, c.gate_chi2)
+            xs.append(xn)
+            Ps.append(Pn)
+            ll.append(lj)
+        L = np.stack(ll, 1)
+        L = np.exp(L - L.max(axis=1, keepdims=True))
+        mu_new = cbar * L
+        mu_new /= mu_new.sum(axis=1, keepdims=True)
+        mu_new = np.clip(mu_new, 1e-6, 1.0)  # never lose a mode entirely
+        mu_new /= mu_new.sum(axis=1, keepdims=True)
+        X = np.stack(xs, 1)
+        PP = np.stack(Ps, 1)
+        x = np.einsum("nj,njs->ns", mu_new, X)
+        dx = X - x[:, None, :]
+        P = np.einsum("nj,njst->nst", mu_new, PP + dx[..., :, None] * dx[..., None, :])
+        self._xm[slots], self._Pm[slots], self._mu[slots] = X, PP, mu_new
+        self._x[slots], self._P[slots] = x, _sym(P)
+
+    def _smooth_step(self, slots: np.ndarray, dt: np.ndarray, xy: np.ndarray) -> None:
+        c = self.config
+        pos_prev = self._x[slots, :2]
+        v_prev = self._x[slots, 2:4]
+        v_r = (xy - pos_prev) / dt[:, None]
+        d_eff = c.delta ** (dt / c.delta_ref_dt)
+        first = self._n[slots] < 2  # no velocity yet: the first difference is the velocity
+        v_s = np.where(first[:, None], v_r, d_eff[:, None] * v_prev + (1 - d_eff[:, None]) * v_r)
+        # Empirical noise: residuals of the one-step linear prediction, scaled by the smoother's gain.
+        have_v = ~first
+        if np.any(have_v):
+            e = xy[have_v] - (pos_prev[have_v] + v_prev[have_v] * dt[have_v, None])
+            _, _, var_e = _smooth_noise_gains(d_eff[have_v], dt[have_v])
+            sample = e[:, :, None] * e[:, None, :] / var_e[:, None, None]
+            sv = slots[have_v]
+            # Running mean (the prior counts as one sample), then an EMA with a ~20-step memory.
+            w = np.maximum(1.0 / (self._n[sv] + 1.0), 0.05)[:, None, None]
+            self._emp[sv] = (1 - w) * self._emp[sv] + w * sample
+        self._x[slots, :2] = xy
+        self._x[slots, 2:4] = v_s
+        self._P[slots, :2, :2] = self._emp[slots]
+
+    def _smooth_predict(self, slots: np.ndarray, he: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+        c = self.config
+        pos = self._x[slots, :2]
+        vel = self._x[slots, 2:4]
+        mean = pos[:, None, :] + vel[:, None, :] * he[:, :, None]
+        dt = self._dt[slots]
+        d_eff = c.delta ** (dt / c.delta_ref_dt)
+        var_v, cov_pv, _ = _smooth_noise_gains(d_eff, dt)
+        emp = self._emp[slots]
+        h = he[:, :, None, None]
+        cov = emp[:, None] * (1 + 2 * h * cov_pv[:, None, None, None] + h**2 * var_v[:, None, None, None])
+        # Few observations: velocity barely known; widen by the prior until it settles.
+        n = self._n[slots]
+        v_prior = np.array([c.init_speed_std_along, c.init_speed_std_across]) ** 2
+        cov[:, :, [0, 1], [0, 1]] += np.where(n[:, None, None] < 2, v_prior[None, None, :], 0.0) * he[:, :, None] ** 2
+        # Unknown acceleration, as white noise of the CV model's density q: the EMA lags a drifting
+        # velocity (error variance q·dt·δ²/(1-δ²)) and the future drift adds q·h³/3.
+        q = 2.0 * np.array([c.accel_std_along, c.accel_std_across]) ** 2 * c.maneuver_time_s
+        lag_var = dt * d_eff**2 / (1 - d_eff**2)
+        proc = lag_var[:, None] * he**2 + he**3 / 3.0
+        cov[:, :, [0, 1], [0, 1]] += proc[:, :, None] * q[None, None, :]
+        return mean, cov
+
+    def _state(self, slots: np.ndarray, ids: np.ndarray) -> KinematicState:
+        x = self._x[slots]
+        vel = x[:, 2:4].copy()
+        acc = x[:, 4:6].copy() if self._S == 6 else np.zeros_like(vel)
+        return KinematicState(
+            ids=ids.copy(),
+            pos=x[:, :2].copy(),
+            vel=vel,
+            acc=acc,
+            speed=np.hypot(vel[:, 0], vel[:, 1]),
+            pos_cov=self._P[slots, :2, :2].copy(),
+            n_obs=self._n[slots].copy(),
+            t=self._t[slots].copy(),
+        )
+
+
+def road_noise_std(cal, image_points: np.ndarray, pixel_std: float = 1.0, floor_m: float = 0.02) -> np.ndarray:
+    """Road-plane noise (N,2) std in metres (along, across) of image points measured to ``pixel_std`` px.
+
+    A pixel covers much more road far from the camera than near it, so the measurement noise of
+    a footprint centre grows along the road; pass the result (times a few pixels of box error)
+    as ``meas_std`` to ``RoadKinematics.update``.  From the Jacobian of ``image_to_road`` at each
+    point (central differences of one pixel): ``cov = pixel_std² J Jᵀ``.  NaN for points at or
+    above the horizon.
+    """
+    from service.geometry import image_to_road
+
+    p = np.asarray(image_points, dtype=float).reshape(-1, 2)
+    if not (np.isfinite(pixel_std) and pixel_std > 0):
+        raise ValueError(f"road_noise_std: pixel_std must be > 0 pixels, got {pixel_std}")
+    n = p.shape[0]
+    offs = np.array([[0.5, 0.0], [-0.5, 0.0], [0.0, 0.5], [0.0, -0.5]])
+    r = image_to_road(cal, (p[None, :, :] + offs[:, None, :]).reshape(-1, 2)).reshape(4, n, 2)
+    J = np.stack([r[0] - r[1], r[2] - r[3]], axis=-1)  # (N, 2 road, 2 pixel): metres per pixel
+    var = pixel_std**2 * np.einsum("nij,nij->ni", J, J)
+    return np.maximum(np.sqrt(var), floor_m)
+
+
+# ---------------------------------------------------------------------------- offline
+def smooth_track(
+    t: np.ndarray,
+    xy: np.ndarray,
+    config: KinematicsConfig | None = None,
+    meas_std: np.ndarray | None = None,
+    rts: bool = True,
+) -> TrackEstimate:
+    """Re-estimate one recorded track: per-time-step position, velocity and speed.
+
+    ``t`` (T,) strictly increasing seconds, ``xy`` (T,2) road metres.  For the Kalman models the
+    forward filter is followed by a Rauch-Tung-Striebel backward pass (``rts=True``), which uses
+    the whole track and so gives the best speed at every step; the ``"smooth"`` model is the
+    paper's causal smoother and has no backward pass.
+    """
+    cfg = config or KinematicsConfig()
+    t = np.asarray(t, dtype=float).reshape(-1)
+    xy = np.asarray(xy, dtype=float)
+    T = t.size
+    if xy.shape != (T, 2):
+        raise ValueError(f"smooth_track: xy must have shape (T, 2) = ({T}, 2), got {xy.shape}")
+    if T == 0:
+        raise ValueError("smooth_track: the track is empty")
+    if not (np.all(np.isfinite(t)) and np.all(np.isfinite(xy))):
+        raise ValueError("smooth_track: t and xy must be finite")
+    if T > 1 and np.any(np.diff(t) <= 0):
+        raise ValueError("smooth_track: timestamps must be strictly increasing")
+    if meas_std is not None:
+        ms = np.asarray(meas_std, dtype=float)
+        if ms.shape[0] != T:
+            raise ValueError(f"smooth_track: meas_std must have one row per time step ({T}), got {ms.shape}")
+
+    # Offline, nothing may be forgotten in a long gap.
+    run_cfg = KinematicsConfig(**{**cfg.__dict__, "max_idle_s": float(max(cfg.max_idle_s, t[-1] - t[0] + 1.0))})
+    if cfg.model == "imm":
+        return _imm_two_filter(t, xy, meas_std, run_cfg, rts)
+    kin = RoadKinematics(run_cfg)
+    S = kin._S
+    xs = np.zeros((T, S))
+    Ps = np.zeros((T, S, S))
+    xps = np.zeros((T, S))
+    Pps = np.zeros((T, S, S))
+    Fs = np.zeros((T, S, S))
+    one = np.array([0])
+    for k in range(T):
+        ms_k = None if meas_std is None else np.asarray(meas_std, dtype=float)[k : k + 1]
+        if cfg.model == "smooth" or k <= 1:  # birth and the two-point start are not Kalman steps
+            kin.update(one, t[k], xy[k : k + 1], ms_k)
+            s = kin._slot[0]
+            xs[k], Ps[k] = kin._x[s], kin._P[s]
+            continue
+        s = kin._slot[0]
+        R = kin._meas_cov(ms_k, 1)
+        dt = np.array([t[k] - kin._t[s]])
+        F, Q = _model_mats(dt, run_cfg)
+        xn, Pn, xp, Pp, _ = _kf_step(kin._x[s : s + 1], kin._P[s : s + 1], F, Q, xy[k : k + 1], R, run_cfg.gate_chi2)
+        kin._x[s], kin._P[s], kin._t[s] = xn[0], Pn[0], t[k]
+        xs[k], Ps[k], xps[k], Pps[k], Fs[k] = xn[0], Pn[0], xp[0], Pp[0], F[0]
+    if cfg.model != "smooth" and rts and T > 1:
+        for k in range(T - 2, 0, -1):
+            G = Ps[k] @ Fs[k + 1].T @ np.linalg.inv(Pps[k + 1])
+            xs[k] = xs[k] + G @ (xs[k + 1] - xps[k + 1])
+            Ps[k] = _sym(Ps[k] + G @ (Ps[k + 1] - Pps[k + 1]) @ G.T)
+        # The first point only served to start the second: extrapolate the smoothed motion back.
+        F0, _ = _full_mats(np.array([t[0] - t[1]]), cfg.order, run_cfg.process_density())
+        xs[0] = F0[0] @ xs[1]
+        Ps[0] = Ps[1]
+    vel = xs[:, 2:4]
+    acc = xs[:, 4:6] if S == 6 else np.zeros_like(vel)
+    vel_cov = Ps[:, 2:4, 2:4] if cfg.model != "smooth" else np.full((T, 2, 2), np.nan)
+    return TrackEstimate(
+        t=t,
+        pos=xs[:, :2].copy(),
+        vel=vel.copy(),
+        acc=acc.copy(),
+        speed=np.hypot(vel[:, 0], vel[:, 1]),
+        pos_cov=Ps[:, :2, :2].copy(),
+        vel_cov=vel_cov.copy(),
+    )
+
+
+def _imm_two_filter(
+    t: np.ndarray, xy: np.ndarray, meas_std: np.ndarray | None, cfg: KinematicsConfig, smooth: bool
+) -> TrackEstimate:
+    """IMM offline: forward IMM fused with a backward IMM (run on reversed time) -- two-filter smoothing.
+
+    At each step the forward posterior (data up to k) is fused in information form with the
+    backward filter's prediction to k (data after k only, so no measurement counts twice).  The
+    fusion is on position and velocity; acceleration is the forward filter's.
+    """
+    T = t.size
+    ms = None if meas_std is None else np.asarray(meas_std, dtype=float)
+    one = np.array([0])
+
+    def run(times: np.ndarray, pts: np.ndarray, ms_: np.ndarray | None, prior: bool):
+        kin = RoadKinematics(cfg)
+        xs, Ps, xb, Pb = np.zeros((T, 6)), np.zeros((T, 6, 6)), np.full((T, 6), np.nan), np.zeros((T, 6, 6))
+        for k in range(T):
+            if prior and k > 0:
+                s = kin._slot[0]
+                xp, Pp = kin._predict_full(np.array([s]), np.array([times[k] - kin._t[s]]))
+                xb[k], Pb[k] = xp[0], Pp[0]
+            kin.update(one, times[k], pts[k : k + 1], None if ms_ is None else ms_[k : k + 1])
+            s = kin._slot[0]
+            xs[k], Ps[k] = kin._x[s], kin._P[s]
+        return xs, Ps, xb, Pb
+
+    xf, Pf, _, _ = run(t, xy, ms, prior=False)
+    x, P = xf.copy(), Pf.copy()
+    if smooth and T > 1:
+        _, _, xb, Pb = run(-t[::-1], xy[::-1], None if ms is None else ms[::-1], prior=True)
+        flip = np.array([1.0, 1, -1, -1, 1, 1])  # reversed time: velocities change sign
+        xb, Pb = xb[::-1] * flip, Pb[::-1] * flip[:, None] * flip[None, :]
+        have = np.all(np.isfinite(xb), axis=1)
+        If = np.linalg.inv(Pf[have, :4, :4])
+        Ib = np.linalg.inv(Pb[have, :4, :4])
+        P4 = np.linalg.inv(If + Ib)
+        x[have, :4] = np.einsum(
+            "nij,nj->ni", P4, np.einsum("nij,nj->ni", If, xf[have, :4]) + np.einsum("nij,nj->ni", Ib, xb[have, :4])
+        )
+        P[have, :4, :4] = _sym(P4)
+    vel = x[:, 2:4]
+    return TrackEstimate(
+        t=t,
+        pos=x[:, :2].copy(),
+        vel=vel.copy(),
+        acc=x[:, 4:6].copy(),
+        speed=np.hypot(vel[:, 0], vel[:, 1]),
+        pos_cov=P[:, :2, :2].copy(),
+        vel_cov=P[:, 2:4, 2:4].copy(),
+    )

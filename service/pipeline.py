@@ -1,0 +1,231 @@
+"""One camera, one frame: detect -> filter -> track -> 3D box -> road plane -> kinematics ->
+danger -> events (DESIGN.md "Pipeline").  No I/O here: frames in, states and alerts out."""
+
+from __future__ import annotations
+
+import time
+from collections.abc import Sequence
+from dataclasses import dataclass, field
+
+import numpy as np
+
+from service.box3d import Box3D, boxes3d_from_contours
+from service.calibration import Calibration
+from service.danger import FrameMeasures
+from service.danger_config import DangerConfig
+from service.detect.base import Detector
+from service.detect.filters import FilterConfig, filter_detections
+from service.events import EventEngine
+from service.geometry import image_to_road, road_to_image
+from service.kinematics import KinematicsConfig, RoadKinematics
+from service.safety import VehicleBatch
+from service.schemas import Alert, FrameState, VehicleState
+from service.tracking import Tracker, TrackerConfig
+from service.types import Track
+
+KMH = 3.6
+REPORTED_HORIZONS = (0.12, 0.24)  # the paper's, written into every vehicle state
+DANGER_HORIZONS = (0.12, 0.24, 0.5, 1.0, 1.5, 2.0)
+STAGES = ("detect", "track", "box3d", "kinematics", "danger")
+
+
+@dataclass
+class PipelineConfig:
+    """Per-camera knobs of the whole chain; each stage keeps its own config type."""
+
+    roi: Sequence[Sequence[float]] | None = None  # road region polygon, image pixels
+    danger: DangerConfig = field(default_factory=DangerConfig)
+    tracker: TrackerConfig = field(default_factory=lambda: TrackerConfig(report_coasting=5))
+    kinematics: KinematicsConfig = field(default_factory=KinematicsConfig)
+    filters: FilterConfig | None = None
+    horizons: tuple[float, ...] = DANGER_HORIZONS
+    max_box_residual_px: float = 12.0  # a contour a box explains worse than this is not measured
+
+
+@dataclass
+class VehicleRecord:
+    """What the pipeline remembers of one track between frames."""
+
+    footprint_rel: np.ndarray  # (4,2) last measured footprint relative to its centre, metres
+    box3d: Box3D | None = None
+    contact_px: np.ndarray | None = None  # image point of the footprint centre (BrnoCompSpeed posX/posY)
+    measured: bool = False  # measured this frame
+
+
+@dataclass
+class FrameResult:
+    state: FrameState
+    alerts: list[Alert]
+    batch: VehicleBatch
+    tracks: list[Track]
+    records: dict[int, VehicleRecord]
+    measures: FrameMeasures | None = None
+    timing_ms: dict[str, float] = field(default_factory=dict)
+
+
+class CameraPipeline:
+    """The per-camera chain.  Call `process` once per frame with increasing timestamps."""
+
+    def __init__(self, calibration: Calibration, detector: Detector, config: PipelineConfig | None = None) -> None:
+        self.cal = calibration
+        self.config = config or PipelineConfig()
+        self.detector = detector
+        self.tracker = Tracker(self.config.tracker)
+        self.kinematics = RoadKinematics(self.config.kinematics)
+        self.events = EventEngine(self.config.danger)
+        self.records: dict[int, VehicleRecord] = {}
+        self.horizons = np.asarray(self.config.horizons, dtype=np.float64)
+        self._reported = [int(np.argmin(np.abs(self.horizons - h))) for h in REPORTED_HORIZONS]
+        self._frame_size: tuple[int, int] | None = None
+
+    def process(self, frame: np.ndarray, t: float, frame_idx: int) -> FrameResult:
+        timing: dict[str, float] = {}
+        clock = time.perf_counter()
+
+        def lap(stage: str) -> None:
+            nonlocal clock
+            now = time.perf_counter()
+            timing[stage] = (now - clock) * 1e3
+            clock = now
+
+        h, w = frame.shape[:2]
+        self._frame_size = (w, h)
+        dets = self.detector.detect(frame, t)
+        dets, fully_visible = filter_detections(dets, (w, h), self.config.roi, self.config.filters)
+        lap("detect")
+        tracks = self.tracker.update(dets, t)
+        lap("track")
+        measured = self._measure(tracks, dets, fully_visible)
+        lap("box3d")
+        batch = self._kinematics(tracks, measured, t)
+        lap("kinematics")
+        measures = self.events.analyzer.update(frame_idx, t, batch)
+        alerts = self.events.step(frame_idx, t, batch, measures)
+        lap("danger")
+        state = self._frame_state(frame_idx, t, batch, tracks)
+        state.danger_max = float(measures.danger.max_danger) if len(batch) >= 2 else 0.0
+        return FrameResult(state, alerts, batch, tracks, self.records, measures, timing)
+
+    # ------------------------------------------------------------------ stages
+    def _measure(self, tracks: list[Track], dets: list, fully_visible: np.ndarray) -> dict[int, np.ndarray]:
+        """3D boxes of the tracks matched this frame to a fully visible detection -> road centres."""
+        todo = [
+            tr
+            for tr in tracks
+            if tr.time_since_update == 0
+            and tr.contour is not None
+            and tr.extra.get("det_index") is not None
+            and fully_visible[tr.extra["det_index"]]
+        ]
+        for rec in self.records.values():
+            rec.measured = False
+        if not todo:
+            return {}
+        boxes, _ = boxes3d_from_contours([tr.contour for tr in todo], self.cal)
+        ok = [
+            (tr, b)
+            for tr, b in zip(todo, boxes, strict=True)
+            if b is not None and b.residual_px <= self.config.max_box_residual_px
+        ]
+        if not ok:
+            return {}
+        bottoms = np.concatenate([b.corners[:4] for _, b in ok])
+        fps = image_to_road(self.cal, bottoms).reshape(-1, 4, 2)
+        good = np.all(np.isfinite(fps), axis=(1, 2))
+        out: dict[int, np.ndarray] = {}
+        for (tr, b), fp, g in zip(ok, fps, good, strict=True):
+            if not g:
+                continue
+            centre = fp.mean(axis=0)
+            rec = self.records.get(tr.id)
+            if rec is None:
+                rec = self.records[tr.id] = VehicleRecord(footprint_rel=fp - centre)
+            rec.footprint_rel = fp - centre
+            rec.box3d = b
+            rec.measured = True
+            out[tr.id] = centre
+        return out
+
+    def _kinematics(self, tracks: list[Track], measured: dict[int, np.ndarray], t: float) -> VehicleBatch:
+        live = {tr.id for tr in tracks} | set(self.tracker_ids())
+        gone = [i for i in self.records if i not in live]
+        if gone:
+            self.kinematics.forget(gone)
+            for i in gone:
+                del self.records[i]
+        if measured:
+            ids = np.fromiter(measured, dtype=np.int64, count=len(measured))
+            self.kinematics.update(ids, t, np.stack([measured[i] for i in ids.tolist()]))
+        known = set(self.kinematics.ids.tolist())
+        report = np.array([tr.id for tr in tracks if tr.id in known and tr.id in self.records], dtype=np.int64)
+        if report.size == 0:
+            return _empty_batch(self.horizons)
+        st = self.kinematics.state(report)
+        mean, cov = self.kinematics.predict(self.horizons, report)
+        # Coasting vehicles are reported where the filter expects them now, not where last seen.
+        now_mean, _ = self.kinematics.predict([1e-9], report)
+        pos = now_mean[:, 0, :]
+        fp = np.stack([self.records[i].footprint_rel for i in report.tolist()]) + pos[:, None, :]
+        cls_of = {tr.id: tr.cls for tr in tracks}
+        return VehicleBatch(
+            ids=report,
+            cls=np.array([cls_of[i] for i in report.tolist()]),
+            pos=pos,
+            vel=st.vel,
+            acc=st.acc,
+            speed=st.speed,
+            footprint=fp,
+            pred_mean=mean,
+            pred_cov=cov,
+            horizons=self.horizons,
+            n_obs=st.n_obs,
+        )
+
+    def tracker_ids(self) -> list[int]:
+        return [tr.id for tr in self.tracker.live_tracks()]
+
+    def _frame_state(self, frame_idx: int, t: float, batch: VehicleBatch, tracks: list[Track]) -> FrameState:
+        boxes = {tr.id: tr.box for tr in tracks}
+        if len(batch):
+            contact = road_to_image(self.cal, batch.pos)
+            for i, p in zip(batch.ids.tolist(), contact, strict=True):
+                self.records[i].contact_px = p
+        vehicles = [
+            VehicleState(
+                id=int(i),
+                cls=str(batch.cls[k]),
+                x_m=float(batch.pos[k, 0]),
+                y_m=float(batch.pos[k, 1]),
+                speed_kmh=float(batch.speed[k] * KMH),
+                footprint_m=[(float(a), float(b)) for a, b in batch.footprint[k]],
+                image_box=tuple(float(v) for v in boxes[int(i)]),
+                pred={
+                    f"{REPORTED_HORIZONS[j]:g}": (
+                        float(batch.pred_mean[k, hi, 0]),
+                        float(batch.pred_mean[k, hi, 1]),
+                    )
+                    for j, hi in enumerate(self._reported)
+                },
+                heading_deg=float(np.degrees(np.arctan2(batch.vel[k, 1], batch.vel[k, 0]))),
+                accel_mps2=float(np.linalg.norm(batch.acc[k])),
+            )
+            for k, i in enumerate(batch.ids.tolist())
+        ]
+        return FrameState(frame=frame_idx, t=t, vehicles=vehicles)
+
+
+def _empty_batch(horizons: np.ndarray) -> VehicleBatch:
+    h = len(horizons)
+    return VehicleBatch(
+        ids=np.zeros(0, dtype=np.int64),
+        cls=np.zeros(0, dtype=str),
+        pos=np.zeros((0, 2)),
+        vel=np.zeros((0, 2)),
+        acc=np.zeros((0, 2)),
+        speed=np.zeros(0),
+        footprint=np.zeros((0, 4, 2)),
+        pred_mean=np.zeros((0, h, 2)),
+        pred_cov=np.zeros((0, h, 2, 2)),
+        horizons=horizons,
+        n_obs=np.zeros(0, dtype=np.int64),
+    )

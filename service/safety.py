@@ -1,0 +1,478 @@
+"""Surrogate safety measures for all vehicle pairs at once (DESIGN.md step 6).
+
+Time to collision (TTC) under constant velocity between the footprints themselves (the exact
+first-contact time of two translating convex quadrangles), time headway, deceleration rate to
+avoid the crash (DRAC), post-encroachment time (PET) from a short occupancy history on a road
+grid, and the conflict type by the angle between headings (SSAM).  Everything is in the road
+frame: metres, seconds; x along the traffic, y across.
+
+Conventions: a measure that does not apply (vehicles not closing, no leader, ...) is ``inf`` in
+the (N, N) arrays, never zero; ``None`` when it leaves the process (JSON has no infinity).
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass
+
+import numpy as np
+
+from service.danger_config import DangerConfig
+from service.gaps import pairwise_gaps
+
+KMH = 3.6  # km/h per m/s
+CONFLICT_TYPES = ("rear_end", "lane_change", "crossing")
+
+
+@dataclass
+class VehicleBatch:
+    """The vehicles of one frame, as the kinematics stage hands them on (road frame, SI units).
+
+    ``speed`` is in m/s (``|vel|`` as the filter reports it); ``pred_mean``/``pred_cov`` are the
+    predicted centre and its covariance at each of ``horizons`` seconds ahead.
+    """
+
+    ids: np.ndarray  # (N,) int
+    cls: np.ndarray  # (N,) str
+    pos: np.ndarray  # (N, 2) m, footprint centre
+    vel: np.ndarray  # (N, 2) m/s
+    acc: np.ndarray  # (N, 2) m/s²
+    speed: np.ndarray  # (N,) m/s
+    footprint: np.ndarray  # (N, 4, 2) m
+    pred_mean: np.ndarray  # (N, H, 2) m
+    pred_cov: np.ndarray  # (N, H, 2, 2) m²
+    horizons: np.ndarray  # (H,) s
+    n_obs: np.ndarray  # (N,) int
+
+    def __post_init__(self) -> None:
+        self.ids = np.asarray(self.ids, dtype=np.int64).reshape(-1)
+        n = len(self.ids)
+        self.horizons = np.asarray(self.horizons, dtype=np.float64).reshape(-1)
+        h = len(self.horizons)
+        self.cls = np.asarray(self.cls, dtype=str).reshape(-1) if n else np.zeros(0, dtype=str)
+        expect = {
+            "pos": (n, 2),
+            "vel": (n, 2),
+            "acc": (n, 2),
+            "speed": (n,),
+            "footprint": (n, 4, 2),
+            "pred_mean": (n, h, 2),
+            "pred_cov": (n, h, 2, 2),
+            "n_obs": (n,),
+        }
+        for name, shape in expect.items():
+            arr = np.asarray(getattr(self, name), dtype=np.int64 if name == "n_obs" else np.float64)
+            if arr.size == 0 and n == 0:
+                arr = arr.reshape(shape)
+            if arr.shape != shape:
+                raise ValueError(f"VehicleBatch.{name}: expected shape {shape} for {n} vehicles, got {arr.shape}")
+            setattr(self, name, arr)
+        if self.cls.shape != (n,):
+            raise ValueError(f"VehicleBatch.cls: expected shape ({n},), got {self.cls.shape}")
+        if len(np.unique(self.ids)) != n:
+            raise ValueError("VehicleBatch.ids: ids must be unique within a frame")
+        if np.any(np.diff(self.horizons) <= 0) or np.any(self.horizons <= 0):
+            raise ValueError(f"VehicleBatch.horizons: expected increasing positive seconds, got {self.horizons}")
+        for name in ("pos", "vel", "footprint"):
+            if not np.all(np.isfinite(getattr(self, name))):
+                raise ValueError(f"VehicleBatch.{name}: values must be finite")
+
+    def __len__(self) -> int:
+        return len(self.ids)
+
+    @classmethod
+    def from_kinematics(
+        cls,
+        ids: np.ndarray,
+        pos: np.ndarray,
+        vel: np.ndarray,
+        footprint: np.ndarray,
+        horizons: np.ndarray = (0.12, 0.24, 0.5, 1.0, 1.5, 2.0),
+        sigma0_m: float = 0.1,
+        sigma_rate_mps: float = 0.3,
+        n_obs: int | np.ndarray = 25,
+        classes: np.ndarray | None = None,
+        acc: np.ndarray | None = None,
+    ) -> VehicleBatch:
+        """A batch with exact kinematic predictions and an isotropic sigma ``sigma0 + rate·h``.
+
+        Constant velocity, or constant acceleration when ``acc`` is given (a braking vehicle
+        stops rather than reverses).  For tests, benchmarks and replaying ground-truth
+        trajectories (the synthetic world).
+        """
+        ids = np.asarray(ids, dtype=np.int64).reshape(-1)
+        n = len(ids)
+        pos = np.asarray(pos, dtype=np.float64).reshape(n, 2)
+        vel = np.asarray(vel, dtype=np.float64).reshape(n, 2)
+        a = np.zeros((n, 2)) if acc is None else np.asarray(acc, dtype=np.float64).reshape(n, 2)
+        hz = np.asarray(horizons, dtype=np.float64).reshape(-1)
+        # Braking (a against v) ends at standstill: t_stop = |v|² / (-a·v).
+        av = np.einsum("nk,nk->n", a, vel)
+        with np.errstate(divide="ignore", invalid="ignore"):
+            t_stop = np.where(av < 0, np.einsum("nk,nk->n", vel, vel) / -av, np.inf)
+        h = np.minimum(hz[None, :], t_stop[:, None])[..., None]  # (N, H, 1)
+        mean = pos[:, None, :] + vel[:, None, :] * h + 0.5 * a[:, None, :] * h**2
+        sig = sigma0_m + sigma_rate_mps * hz
+        cov = np.zeros((n, len(hz), 2, 2))
+        cov[..., 0, 0] = sig**2
+        cov[..., 1, 1] = sig**2
+        return cls(
+            ids=ids,
+            cls=np.array(["car"] * n) if classes is None else np.asarray(classes, dtype=str),
+            pos=pos,
+            vel=vel,
+            acc=a,
+            speed=np.linalg.norm(vel, axis=1),
+            footprint=footprint,
+            pred_mean=mean,
+            pred_cov=cov,
+            horizons=hz,
+            n_obs=np.broadcast_to(np.asarray(n_obs), (n,)).copy(),
+        )
+
+
+def box_footprint(center: np.ndarray, length: float = 4.5, width: float = 1.8, heading: float = 0.0) -> np.ndarray:
+    """(4, 2) rectangle centred at ``center`` with its long axis at ``heading`` radians (counter-clockwise)."""
+    c, s = np.cos(heading), np.sin(heading)
+    local = np.array([[1, 1], [-1, 1], [-1, -1], [1, -1]], dtype=np.float64) * [length / 2, width / 2]
+    rot = np.array([[c, -s], [s, c]])
+    return np.asarray(center, dtype=np.float64) + local @ rot.T
+
+
+@dataclass
+class PairMeasures:
+    """All-pairs measures of one frame; (N, N) arrays are symmetric except headway (row = follower)."""
+
+    gap: np.ndarray  # (N, N) m
+    ttc: np.ndarray  # (N, N) s, inf where not on a collision course within ttc_horizon_s
+    drac: np.ndarray  # (N, N) m/s², nan where TTC is undefined or zero (already in contact)
+    closing: np.ndarray  # (N, N) m/s, rate at which the centres approach (negative: separating)
+    delta_v: np.ndarray  # (N, N) m/s, |v_i - v_j|
+    angle: np.ndarray  # (N, N) degrees between headings, 0..180
+    headway: np.ndarray  # (N, N) s, row follower to column leader; inf elsewhere
+    leader: np.ndarray  # (N,) index of each vehicle's leader, -1 for none
+    heading: np.ndarray  # (N, 2) unit heading used (velocity direction, footprint axis when slow)
+
+
+def headings(batch: VehicleBatch, min_speed_mps: float = 0.5) -> np.ndarray:
+    """Unit heading per vehicle: the velocity direction, or the footprint's long axis (towards +x) when slow."""
+    n = len(batch)
+    if n == 0:
+        return np.zeros((0, 2))
+    fp = batch.footprint
+    e1, e2 = fp[:, 1] - fp[:, 0], fp[:, 2] - fp[:, 1]
+    long_axis = np.where((np.linalg.norm(e1, axis=1) >= np.linalg.norm(e2, axis=1))[:, None], e1, e2)
+    long_axis = long_axis * np.where(long_axis[:, :1] < 0, -1.0, 1.0)
+    sp = np.linalg.norm(batch.vel, axis=1)
+    d = np.where((sp >= min_speed_mps)[:, None], batch.vel, long_axis)
+    norm = np.linalg.norm(d, axis=1, keepdims=True)
+    return d / np.where(norm > 0, norm, 1.0)
+
+
+def angle_between(h1: np.ndarray, h2: np.ndarray) -> np.ndarray:
+    """Angle in degrees (0..180) between unit headings, broadcast."""
+    dot = np.clip(np.sum(h1 * h2, axis=-1), -1.0, 1.0)
+    return np.degrees(np.arccos(dot))
+
+
+def conflict_type(angle_deg: np.ndarray | float, cfg: DangerConfig | None = None) -> np.ndarray:
+    """SSAM conflict type index into CONFLICT_TYPES: rear-end < 30°, crossing > 85°, lane change between."""
+    cfg = cfg or DangerConfig()
+    a = np.asarray(angle_deg, dtype=np.float64)
+    return np.where(a < cfg.rear_end_max_deg, 0, np.where(a > cfg.crossing_min_deg, 2, 1))
+
+
+def _cross2(a: np.ndarray, b: np.ndarray) -> np.ndarray:
+    return a[..., 0] * b[..., 1] - a[..., 1] * b[..., 0]
+
+
+def _ray_hits(verts: np.ndarray, w: np.ndarray, poly: np.ndarray) -> np.ndarray:
+    """Earliest t >= 0 at which points ``verts + t·w`` (P, 4, 2) cross an edge of ``poly`` (P, 4, 2); inf if never."""
+    a = poly[:, None, :, :]  # (P, 1, 4 edges, 2)
+    e = np.roll(poly, -1, axis=1)[:, None, :, :] - a
+    p = verts[:, :, None, :]  # (P, 4 verts, 1, 2)
+    ww = w[:, None, None, :]
+    denom = _cross2(ww, e)  # (P, 4, 4)
+    ap = a - p
+    with np.errstate(divide="ignore", invalid="ignore"):
+        t = _cross2(ap, e) / denom
+        s = _cross2(ap, ww) / denom
+    ok = (np.abs(denom) > 1e-12) & (t >= 0) & (s >= -1e-9) & (s <= 1 + 1e-9)
+    return np.where(ok, t, np.inf).min(axis=(1, 2))
+
+
+def swept_ttc(footprints: np.ndarray, vel: np.ndarray, gap: np.ndarray, cfg: DangerConfig | None = None) -> np.ndarray:
+    """Exact constant-velocity time to first contact between translating footprints, all pairs (N, N).
+
+    Two translating convex quadrangles first touch where a vertex of one meets an edge of the
+    other, so the TTC is the earliest of the 32 vertex-ray/edge crossings (relative motion).
+    Pairs already in contact get 0 when their centres approach and inf otherwise; pairs that do
+    not close, or would meet only after ``ttc_horizon_s``, get inf.
+    """
+    cfg = cfg or DangerConfig()
+    fp = np.asarray(footprints, dtype=np.float64)
+    v = np.asarray(vel, dtype=np.float64)
+    n = len(fp)
+    out = np.full((n, n), np.inf)
+    if n < 2:
+        return out
+    i, j = np.triu_indices(n, k=1)
+    w = v[j] - v[i]  # motion of j relative to i
+    wn = np.linalg.norm(w, axis=1)
+    g = gap[i, j]
+    # Only pairs that could meet within the horizon need the 32 ray tests: closing fast enough, and
+    # the relative path sweeping one footprint over the other.  Across the relative motion nothing
+    # changes, so the footprints' extents projected on its normal must overlap (a separating axis).
+    ctr = _centres(fp)
+    rad = np.linalg.norm(fp - ctr[:, None, :], axis=2).max(axis=1)
+    d = ctr[j] - ctr[i]
+    along = np.einsum("pk,pk->p", d, w)
+    quick = (wn > cfg.min_closing_mps) & (g <= wn * cfg.ttc_horizon_s) & (g > 0)
+    quick &= (along < 0) | (np.einsum("pk,pk->p", d, d) <= (rad[i] + rad[j]) ** 2)
+    cand = quick.copy()
+    if np.any(quick):
+        q = np.nonzero(quick)[0]
+        nrm = np.stack([-w[q, 1], w[q, 0]], axis=1) / wn[q, None]
+        ext_i = np.abs(np.einsum("pkc,pc->pk", fp[i[q]] - ctr[i[q], None, :], nrm)).max(axis=1)
+        ext_j = np.abs(np.einsum("pkc,pc->pk", fp[j[q]] - ctr[j[q], None, :], nrm)).max(axis=1)
+        cand[q] = np.abs(np.einsum("pc,pc->p", d[q], nrm)) <= ext_i + ext_j + 1e-9
+    ttc = np.full(len(i), np.inf)
+    if np.any(cand):
+        ci, cj, cw = i[cand], j[cand], w[cand]
+        t1 = _ray_hits(fp[cj], cw, fp[ci])
+        t2 = _ray_hits(fp[ci], -cw, fp[cj])
+        tt = np.minimum(t1, t2)
+        ttc[cand] = np.where(tt <= cfg.ttc_horizon_s, tt, np.inf)
+    # In contact already: collision course only if the centres still approach.
+    touch = g <= 0
+    if np.any(touch):
+        rel = d[touch]
+        approach = np.einsum("pk,pk->p", rel, w[touch]) < -cfg.min_closing_mps * np.linalg.norm(rel, axis=1)
+        ttc[touch] = np.where(approach, 0.0, np.inf)
+    out[i, j] = ttc
+    out[j, i] = ttc
+    return out
+
+
+def _centres(fp: np.ndarray) -> np.ndarray:
+    return fp.mean(axis=1)
+
+
+def time_headway(
+    batch: VehicleBatch, heading: np.ndarray, cfg: DangerConfig | None = None
+) -> tuple[np.ndarray, np.ndarray]:
+    """Time gap from each follower (row) to each vehicle ahead of it in its lane (column), and the leader.
+
+    "Ahead in its lane": along the follower's heading the other footprint starts beyond the
+    follower's front, and across it the two overlap by at least ``follow_lateral_overlap_m``.
+    The time is the follower's time to reach the leader's rear at its current speed.  Inf where
+    it does not apply or the follower is slower than ``headway_min_speed_kmh``.
+    """
+    cfg = cfg or DangerConfig()
+    n = len(batch)
+    hw = np.full((n, n), np.inf)
+    leader = np.full(n, -1, dtype=np.int64)
+    if n < 2:
+        return hw, leader
+    d = heading  # (N, 2)
+    nrm = np.stack([-d[:, 1], d[:, 0]], axis=1)
+    fp = batch.footprint
+    # projections of every footprint (j) on every vehicle's axes (i): (N_i, N_j, 4)
+    lon = np.einsum("jkc,ic->ijk", fp, d)
+    lat = np.einsum("jkc,ic->ijk", fp, nrm)
+    lon_min, lon_max = lon.min(axis=2), lon.max(axis=2)
+    lat_min, lat_max = lat.min(axis=2), lat.max(axis=2)
+    own_front = np.diagonal(lon_max)[:, None]
+    own_lat_min, own_lat_max = np.diagonal(lat_min)[:, None], np.diagonal(lat_max)[:, None]
+    lat_overlap = np.minimum(lat_max, own_lat_max) - np.maximum(lat_min, own_lat_min)
+    gap = lon_min - own_front
+    ahead = (gap >= 0) & (lat_overlap >= cfg.follow_lateral_overlap_m)
+    np.fill_diagonal(ahead, False)
+    fast = batch.speed >= cfg.headway_min_speed_kmh / KMH
+    ok = ahead & fast[:, None]
+    with np.errstate(divide="ignore"):
+        hw = np.where(ok, gap / np.maximum(batch.speed, 1e-9)[:, None], np.inf)
+    has = np.isfinite(hw).any(axis=1)
+    leader = np.where(has, np.argmin(hw, axis=1), -1)
+    return hw, leader
+
+
+def pair_measures(batch: VehicleBatch, cfg: DangerConfig | None = None, gaps: np.ndarray | None = None) -> PairMeasures:
+    """Every surrogate safety measure that needs only the current frame, all pairs at once."""
+    cfg = cfg or DangerConfig()
+    n = len(batch)
+    gap = pairwise_gaps(batch.footprint) if gaps is None else np.asarray(gaps, dtype=np.float64)
+    if gap.shape != (n, n):
+        raise ValueError(f"gaps: expected shape ({n}, {n}), got {gap.shape}")
+    ttc = swept_ttc(batch.footprint, batch.vel, gap, cfg)
+    with np.errstate(divide="ignore", invalid="ignore"):
+        # DRAC = v_c² / (2 gap) with v_c = gap / TTC the mean closing speed until contact.
+        drac = np.where(np.isfinite(ttc) & (ttc > 0), gap / (2.0 * ttc**2), np.nan)
+    dp = batch.pos[None, :, :] - batch.pos[:, None, :]  # j - i
+    dv = batch.vel[None, :, :] - batch.vel[:, None, :]
+    dist = np.linalg.norm(dp, axis=2)
+    with np.errstate(divide="ignore", invalid="ignore"):
+        closing = np.where(dist > 0, -np.einsum("ijk,ijk->ij", dp, dv) / dist, 0.0)
+    head = headings(batch)
+    angle = angle_between(head[:, None, :], head[None, :, :])
+    hw, leader = time_headway(batch, head, cfg)
+    return PairMeasures(
+        gap=gap,
+        ttc=ttc,
+        drac=drac,
+        closing=closing,
+        delta_v=np.linalg.norm(dv, axis=2),
+        angle=angle,
+        headway=hw,
+        leader=leader,
+        heading=head,
+    )
+
+
+# --------------------------------------------------------------------------------------------
+# Post-encroachment time
+# --------------------------------------------------------------------------------------------
+
+
+@dataclass
+class PetEvent:
+    """Vehicle ``second`` entered road cells that ``first`` had left ``pet_s`` seconds before."""
+
+    first: int  # vehicle id
+    second: int  # vehicle id
+    pet_s: float
+    angle_deg: float  # between the first's heading when it was there and the second's now
+    location: tuple[float, float]
+
+
+def raster_cells(footprints: np.ndarray, cell: float) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+    """Cells of a lattice (size ``cell``, origin 0) whose centres lie inside each convex footprint.
+
+    Returns (owner index, ix, iy) flat arrays.  Vectorised over vehicles: each looks at its own
+    bounding window, all windows padded to the largest.
+    """
+    fp = np.asarray(footprints, dtype=np.float64)
+    n = len(fp)
+    if n == 0:
+        e = np.zeros(0, dtype=np.int64)
+        return e, e, e
+    lo = np.floor(fp.min(axis=1) / cell).astype(np.int64)  # (N, 2)
+    hi = np.ceil(fp.max(axis=1) / cell).astype(np.int64)
+    size = (hi - lo).max(axis=0) + 1
+    gx = lo[:, 0:1] + np.arange(size[0])[None, :]  # (N, wx)
+    gy = lo[:, 1:2] + np.arange(size[1])[None, :]
+    cx = ((gx + 0.5) * cell)[:, :, None]  # (N, wx, 1)
+    cy = ((gy + 0.5) * cell)[:, None, :]  # (N, 1, wy)
+    inside = inside_convex(fp, cx, cy)
+    owner, a, b = np.nonzero(inside)
+    return owner, gx[owner, a], gy[owner, b]
+
+
+def inside_convex(fp: np.ndarray, x: np.ndarray, y: np.ndarray) -> np.ndarray:
+    """Whether points (x, y) (broadcast to (N, ...)) lie inside convex quadrangles fp (N, 4, 2), either winding."""
+    area2 = _cross2(fp[:, 1] - fp[:, 0], fp[:, 2] - fp[:, 0]) + _cross2(fp[:, 2] - fp[:, 0], fp[:, 3] - fp[:, 0])
+    sgn = np.where(area2 >= 0, 1.0, -1.0)
+    extra = (1,) * (x.ndim - 1)
+    ok = None
+    for k in range(4):
+        a = fp[:, k]
+        b = fp[:, (k + 1) % 4]
+        ax, ay = a[:, 0].reshape(-1, *extra), a[:, 1].reshape(-1, *extra)
+        ex, ey = (b[:, 0] - a[:, 0]).reshape(-1, *extra), (b[:, 1] - a[:, 1]).reshape(-1, *extra)
+        c = (ex * (y - ay) - ey * (x - ax)) * sgn.reshape(-1, *extra) >= 0
+        ok = c if ok is None else ok & c
+    return ok
+
+
+class PetTracker:
+    """Remembers, per road cell, who last occupied it, when, and heading which way.
+
+    Each frame the footprints are rasterised; a vehicle entering cells last occupied by another
+    within ``pet_window_s`` yields a PET (its arrival time minus the other's last presence), the
+    minimum over the cells per pair and frame.  The grid is dense and grows with the vehicles
+    (or is fixed to ``extent_m``), so the road extent need not be known in advance.
+    """
+
+    MAX_CELLS = 4_000_000  # bounds memory (about 100 MB) whatever the tracks do
+    MARGIN = 40  # cells added around the vehicles when the grid grows
+
+    def __init__(self, cfg: DangerConfig | None = None) -> None:
+        self.cfg = cfg or DangerConfig()
+        self._i0 = np.zeros(2, dtype=np.int64)  # lattice index of cell [0, 0] (ix, iy)
+        self._t = np.full((0, 0), -np.inf)  # [iy, ix] last time occupied
+        self._id = np.full((0, 0), -1, dtype=np.int64)
+        self._h = np.zeros((0, 0, 2), dtype=np.float32)
+        self._fixed = False
+        if self.cfg.extent_m is not None:
+            x0, x1, y0, y1 = self.cfg.extent_m
+            c = self.cfg.pet_cell_m
+            lo = np.floor(np.array([x0, y0]) / c).astype(np.int64)
+            hi = np.ceil(np.array([x1, y1]) / c).astype(np.int64)
+            self._alloc(lo, hi)
+            self._fixed = True
+
+    def _alloc(self, lo: np.ndarray, hi: np.ndarray) -> None:
+        shape = (int(hi[1] - lo[1]) + 1, int(hi[0] - lo[0]) + 1)
+        t = np.full(shape, -np.inf)
+        vid = np.full(shape, -1, dtype=np.int64)
+        h = np.zeros((*shape, 2), dtype=np.float32)
+        if self._t.size:
+            oy, ox = self._i0[1] - lo[1], self._i0[0] - lo[0]
+            sy, sx = self._t.shape
+            t[oy : oy + sy, ox : ox + sx] = self._t
+            vid[oy : oy + sy, ox : ox + sx] = self._id
+            h[oy : oy + sy, ox : ox + sx] = self._h
+        self._i0, self._t, self._id, self._h = lo.copy(), t, vid, h
+
+    def _ensure(self, lo: np.ndarray, hi: np.ndarray) -> None:
+        if self._fixed:
+            return
+        cur_lo = self._i0
+        cur_hi = self._i0 + np.array(self._t.shape[::-1]) - 1
+        if self._t.size and np.all(lo >= cur_lo) and np.all(hi <= cur_hi):
+            return
+        new_lo = np.minimum(lo - self.MARGIN, cur_lo) if self._t.size else lo - self.MARGIN
+        new_hi = np.maximum(hi + self.MARGIN, cur_hi) if self._t.size else hi + self.MARGIN
+        if np.prod(new_hi - new_lo + 1) > self.MAX_CELLS:
+            # Restart around the present vehicles rather than grow without bound.
+            self._t = np.full((0, 0), -np.inf)
+            new_lo, new_hi = lo - self.MARGIN, hi + self.MARGIN
+        self._alloc(new_lo, new_hi)
+
+    def update(self, t: float, batch: VehicleBatch, heading: np.ndarray | None = None) -> list[PetEvent]:
+        cfg = self.cfg
+        if len(batch) == 0:
+            return []
+        head = headings(batch) if heading is None else heading
+        owner, ix, iy = raster_cells(batch.footprint, cfg.pet_cell_m)
+        if len(owner) == 0:
+            return []
+        self._ensure(np.array([ix.min(), iy.min()]), np.array([ix.max(), iy.max()]))
+        c = ix - self._i0[0]
+        r = iy - self._i0[1]
+        keep = (r >= 0) & (r < self._t.shape[0]) & (c >= 0) & (c < self._t.shape[1])
+        owner, r, c = owner[keep], r[keep], c[keep]
+        vid = batch.ids[owner]
+        # Read every cell's previous occupant before writing this frame's (simultaneous occupancy is
+        # contact, which the gaps report; it is not an encroachment).
+        prev_t, prev_id, prev_h = self._t[r, c], self._id[r, c], self._h[r, c]
+        dt = t - prev_t
+        ok = (prev_id >= 0) & (prev_id != vid) & (dt > 0) & (dt <= cfg.pet_window_s)
+        self._t[r, c] = t
+        self._id[r, c] = vid
+        self._h[r, c] = head[owner]
+        if not np.any(ok):
+            return []
+        pid, sid, dt, o = prev_id[ok], vid[ok], dt[ok], owner[ok]
+        ph, rr, cc = prev_h[ok], r[ok], c[ok]
+        order = np.lexsort((dt, sid, pid))  # by pair, then shortest PET first
+        pid, sid = pid[order], sid[order]
+        first = np.ones(len(order), dtype=bool)
+        first[1:] = (pid[1:] != pid[:-1]) | (sid[1:] != sid[:-1])
+        sel = order[first]
+        ang = angle_between(ph[sel].astype(np.float64), head[o[sel]])
+        x = (cc[sel] + self._i0[0] + 0.5) * cfg.pet_cell_m
+        y = (rr[sel] + self._i0[1] + 0.5) * cfg.pet_cell_m
+        return [
+            PetEvent(int(a), int(b), float(p), float(g), (float(xx), float(yy)))
+            for a, b, p, g, xx, yy in zip(pid[first], sid[first], dt[sel], ang, x, y, strict=True)
+        ]

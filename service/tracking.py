@@ -1,0 +1,396 @@
+"""Multi-object tracking of vehicle boxes in the image (SORT / ByteTrack style).
+
+Each track carries a filterpy ``KalmanFilter`` on the image box with state
+``(cx, cy, w, h, vcx, vcy, vw, vh)``; the noise is proportional to the box height (as in
+Deep-SORT), so near (big) and far (small) vehicles are treated alike.  Every frame:
+
+1. all tracks are predicted to the frame time (timestamps, when given, set the step so a
+   dropped frame is a longer step, not a miss of the model);
+2. high-score detections are assigned to all live tracks by the Hungarian algorithm on
+   ``1 - IoU`` (optionally blended with a colour-histogram distance), gated by a minimum IoU;
+3. low-score detections get a second chance against the tracks still unmatched that were
+   seen on the previous frame (ByteTrack's idea: an occluded vehicle's detection often
+   survives with a low score, and it is far more likely to be that vehicle than a new one);
+4. unmatched high-score detections start tentative tracks; a tentative track is confirmed
+   after ``min_hits`` hits and dropped on ``max_age_tentative`` misses; a confirmed track
+   coasts on its prediction and is dropped after ``max_age`` missed frames.
+
+``Tracker.update`` returns, by default, the confirmed tracks matched in this frame
+(``report_coasting=0``): those are the ones with a fresh box and contour to measure.  With
+``report_coasting=k`` confirmed tracks that coast for up to ``k`` frames are returned as well,
+with their predicted box, ``time_since_update > 0`` and ``contour=None``.  Ids are stable
+through such gaps either way: a track that reappears within ``max_age`` frames keeps its id.
+"""
+
+from __future__ import annotations
+
+from collections import Counter
+from collections.abc import Sequence
+from dataclasses import dataclass, field
+
+import numpy as np
+from filterpy.kalman import KalmanFilter
+from scipy.optimize import linear_sum_assignment
+
+from service.types import Detection, Track
+
+__all__ = ["TrackerConfig", "Tracker", "iou_matrix", "box_histogram"]
+
+_BIG = 1e6  # cost of a forbidden (gated-out) pairing in the assignment
+
+
+@dataclass
+class TrackerConfig:
+    """Tracker knobs.  Frame counts are in frames of the nominal frame interval."""
+
+    high_score: float = 0.5  # detections at or above this score take part in the first pass
+    low_score: float = 0.1  # detections in [low_score, high_score) only in the second pass; below: ignored
+    new_track_score: float | None = None  # minimum score to start a track; None: high_score
+    match_iou: float = 0.2  # first pass: minimum IoU between predicted track box and detection
+    low_match_iou: float = 0.4  # second pass is stricter: a low-score box must overlap well
+    min_hits: int = 3  # hits before a track is confirmed (reported)
+    max_age: int = 15  # a confirmed track is dropped when it has missed more than this many frames
+    max_age_tentative: int = 1  # same for an unconfirmed track
+    report_coasting: int = 0  # also report confirmed tracks coasting for at most this many frames
+    appearance_weight: float = 0.0  # weight of the colour-histogram distance in the cost (0: off)
+    appearance_momentum: float = 0.8  # EMA factor of a track's histogram
+    hist_bins: tuple[int, int] = (8, 4)  # hue x saturation bins of the appearance histogram
+    pos_noise: float = 1.0 / 20.0  # process noise std of position/size per frame, relative to box height
+    vel_noise: float = 1.0 / 160.0  # process noise std of velocities per frame, relative to box height
+    meas_noise: float = 1.0 / 20.0  # measurement noise std of a detection box, relative to its height
+    frame_dt: float | None = None  # nominal frame interval in seconds; None: learnt from timestamps
+
+    def __post_init__(self) -> None:
+        if not 0.0 <= self.low_score <= self.high_score <= 1.0:
+            raise ValueError(
+                f"TrackerConfig: need 0 <= low_score <= high_score <= 1, got low_score={self.low_score}, "
+                f"high_score={self.high_score}"
+            )
+        nts = self.high_score if self.new_track_score is None else self.new_track_score
+        if not self.high_score <= nts <= 1.0:
+            raise ValueError(f"TrackerConfig: new_track_score must be in [high_score, 1], got {nts}")
+        for name in ("match_iou", "low_match_iou"):
+            v = getattr(self, name)
+            if not 0.0 < v <= 1.0:
+                raise ValueError(f"TrackerConfig: {name} must be in (0, 1], got {v}")
+        for name in ("min_hits", "max_age", "max_age_tentative"):
+            v = getattr(self, name)
+            if not isinstance(v, int) or v < 1:
+                raise ValueError(f"TrackerConfig: {name} must be an integer >= 1, got {v!r}")
+        if not isinstance(self.report_coasting, int) or not 0 <= self.report_coasting <= self.max_age:
+            raise ValueError(
+                f"TrackerConfig: report_coasting must be an integer in [0, max_age={self.max_age}], "
+                f"got {self.report_coasting!r}"
+            )
+        if not 0.0 <= self.appearance_weight < 1.0:
+            raise ValueError(f"TrackerConfig: appearance_weight must be in [0, 1), got {self.appearance_weight}")
+        if not 0.0 <= self.appearance_momentum < 1.0:
+            raise ValueError(f"TrackerConfig: appearance_momentum must be in [0, 1), got {self.appearance_momentum}")
+        if min(self.pos_noise, self.vel_noise, self.meas_noise) <= 0:
+            raise ValueError("TrackerConfig: pos_noise, vel_noise and meas_noise must be > 0")
+        if self.frame_dt is not None and not self.frame_dt > 0:
+            raise ValueError(f"TrackerConfig: frame_dt must be > 0 seconds or None, got {self.frame_dt}")
+
+    @property
+    def start_score(self) -> float:
+        return self.high_score if self.new_track_score is None else self.new_track_score
+
+
+def iou_matrix(a: np.ndarray, b: np.ndarray) -> np.ndarray:
+    """IoU of every box in ``a`` (N,4) with every box in ``b`` (M,4), boxes x1,y1,x2,y2 -> (N,M)."""
+    a = np.asarray(a, dtype=float).reshape(-1, 4)
+    b = np.asarray(b, dtype=float).reshape(-1, 4)
+    ix1 = np.maximum(a[:, None, 0], b[None, :, 0])
+    iy1 = np.maximum(a[:, None, 1], b[None, :, 1])
+    ix2 = np.minimum(a[:, None, 2], b[None, :, 2])
+    iy2 = np.minimum(a[:, None, 3], b[None, :, 3])
+    inter = np.clip(ix2 - ix1, 0.0, None) * np.clip(iy2 - iy1, 0.0, None)
+    area_a = (a[:, 2] - a[:, 0]) * (a[:, 3] - a[:, 1])
+    area_b = (b[:, 2] - b[:, 0]) * (b[:, 3] - b[:, 1])
+    union = area_a[:, None] + area_b[None, :] - inter
+    with np.errstate(invalid="ignore", divide="ignore"):
+        out = np.where(union > 0, inter / union, 0.0)
+    return out
+
+
+def box_histogram(frame: np.ndarray, box: np.ndarray, bins: tuple[int, int] = (8, 4)) -> np.ndarray:
+    """Normalised hue x saturation histogram of the box region (a cheap appearance cue).
+
+    Sub-sampled to at most ~64x64 pixels: the cue only needs the dominant colours, and it keeps
+    the cost flat whatever the box size.
+    """
+    import cv2
+
+    h_img, w_img = frame.shape[:2]
+    x1, y1, x2, y2 = (int(round(v)) for v in box)
+    x1, x2 = max(0, min(x1, w_img - 1)), max(1, min(x2, w_img))
+    y1, y2 = max(0, min(y1, h_img - 1)), max(1, min(y2, h_img))
+    if x2 <= x1 or y2 <= y1:
+        return np.full(bins[0] * bins[1], 1.0 / (bins[0] * bins[1]), dtype=np.float32)
+    sy = max(1, (y2 - y1) // 64)
+    sx = max(1, (x2 - x1) // 64)
+    patch = np.ascontiguousarray(frame[y1:y2:sy, x1:x2:sx])
+    if patch.ndim == 2:  # grey frames: hue is meaningless, use a grey-level histogram in the same layout
+        hist = np.histogram(patch, bins=bins[0] * bins[1], range=(0, 256))[0].astype(np.float32)
+    else:
+        hsv = cv2.cvtColor(patch, cv2.COLOR_BGR2HSV)
+        hist = cv2.calcHist([hsv], [0, 1], None, list(bins), [0, 180, 0, 256]).ravel()
+    s = float(hist.sum())
+    return (hist / s).astype(np.float32) if s > 0 else hist.astype(np.float32)
+
+
+def _hist_distance(a: np.ndarray, b: np.ndarray) -> np.ndarray:
+    """Hellinger (Bhattacharyya-type) distance between rows of a (N,K) and b (M,K) -> (N,M) in [0, 1]."""
+    bc = np.sqrt(a)[:, None, :] * np.sqrt(b)[None, :, :]
+    return np.sqrt(np.clip(1.0 - bc.sum(axis=2), 0.0, 1.0))
+
+
+def _box_to_z(box: np.ndarray) -> np.ndarray:
+    x1, y1, x2, y2 = box
+    return np.array([(x1 + x2) / 2.0, (y1 + y2) / 2.0, x2 - x1, y2 - y1])
+
+
+@dataclass
+class _TrackState:
+    id: int
+    kf: KalmanFilter
+    cls_votes: Counter
+    score: float
+    contour: np.ndarray | None
+    hits: int = 1
+    age: int = 1
+    time_since_update: int = 0
+    confirmed: bool = False
+    hist: np.ndarray | None = None
+    det_index: int | None = None
+    extra: dict = field(default_factory=dict)
+
+    def box(self) -> np.ndarray:
+        cx, cy, w, h = self.kf.x[:4]
+        w, h = max(float(w), 1.0), max(float(h), 1.0)
+        return np.array([cx - w / 2.0, cy - h / 2.0, cx + w / 2.0, cy + h / 2.0])
+
+
+class Tracker:
+    """Tracks vehicle boxes over frames; call ``update`` once per frame, in time order."""
+
+    def __init__(self, config: TrackerConfig | None = None) -> None:
+        self.config = config or TrackerConfig()
+        self._tracks: list[_TrackState] = []
+        self._next_id = 1
+        self._frame = 0
+        self._t_last: float | None = None
+        self._dt_nominal: float | None = self.config.frame_dt
+        c = self.config
+        self._H = np.eye(4, 8)
+
+        # Unit-noise templates, scaled per track by its box height (built once: this is the hot path).
+        self._Q_unit = np.diag(np.r_[np.full(4, c.pos_noise**2), np.full(4, c.vel_noise**2)])
+        self._R_unit = np.eye(4) * c.meas_noise**2
+        self._F_cache: dict[int, np.ndarray] = {}
+
+    # ------------------------------------------------------------------ public
+    @property
+    def frame_count(self) -> int:
+        return self._frame
+
+    def live_tracks(self) -> list[Track]:
+        """All tracks still alive (tentative, confirmed and coasting), for debugging and drawing."""
+        return [self._public(s) for s in self._tracks]
+
+    def update(
+        self,
+        detections: Sequence[Detection],
+        t: float | None = None,
+        frame: np.ndarray | None = None,
+    ) -> list[Track]:
+        """Advance one frame with this frame's detections (at time ``t`` seconds, if known).
+
+        ``frame`` (BGR image) is only used when the appearance cue is on.  Returns the confirmed
+        tracks matched this frame, plus those coasting for at most ``report_coasting`` frames;
+        ``Track.extra["det_index"]`` is the index in ``detections`` of the matched detection
+        (None for a coasting track).
+        """
+        c = self.config
+        boxes, scores = self._validate(detections)
+        steps = self._steps(t)
+        self._frame += 1
+
+        use_app = c.appearance_weight > 0 and frame is not None and len(detections) > 0
+        det_hists = np.stack([box_histogram(frame, b, c.hist_bins) for b in boxes]) if use_app else None
+
+        # 1. predict every track to this frame.
+        for s in self._tracks:
+            self._predict(s, steps)
+            s.age += 1
+            s.time_since_update += steps
+            s.det_index = None
+            s.contour = None
+
+        n_trk = len(self._tracks)
+        trk_boxes = np.stack([s.box() for s in self._tracks]) if n_trk else np.zeros((0, 4))
+        iou = iou_matrix(trk_boxes, boxes)
+
+        high = np.flatnonzero(scores >= c.high_score)
+        low = np.flatnonzero((scores >= c.low_score) & (scores < c.high_score))
+
+        # 2. first pass: high-score detections against all tracks.
+        cost = 1.0 - iou[:, high]
+        if use_app and n_trk and high.size:
+            uniform = np.full(det_hists.shape[1], 1.0 / det_hists.shape[1], dtype=np.float32)
+            trk_hists = np.stack([s.hist if s.hist is not None else uniform for s in self._tracks])
+            app = _hist_distance(trk_hists, det_hists[high])
+            cost = (1.0 - c.appearance_weight) * cost + c.appearance_weight * app
+        m1_t, m1_d = self._assign(cost, iou[:, high] >= c.match_iou)
+        matched_t = set(m1_t.tolist())
+        pairs = list(zip(m1_t.tolist(), high[m1_d].tolist(), strict=True))
+
+        # 3. second pass: low-score detections against unmatched tracks seen last frame.
+        cand = np.array(
+            [i for i in range(n_trk) if i not in matched_t and self._tracks[i].time_since_update <= steps],
+            dtype=int,
+        )
+        if cand.size and low.size:
+            sub = iou[np.ix_(cand, low)]
+            m2_t, m2_d = self._assign(1.0 - sub, sub >= c.low_match_iou)
+            pairs += list(zip(cand[m2_t].tolist(), low[m2_d].tolist(), strict=True))
+
+        used_d = set()
+        for ti, di in pairs:
+            s = self._tracks[ti]
+            self._correct(s, boxes[di], detections[di])
+            s.det_index = di
+            if det_hists is not None:
+                s.hist = (
+                    det_hists[di]
+                    if s.hist is None
+                    else c.appearance_momentum * s.hist + (1.0 - c.appearance_momentum) * det_hists[di]
+                )
+            used_d.add(di)
+
+        # 4. expire, then start new tracks from unmatched confident detections.
+        self._tracks = [
+            s for s in self._tracks if s.time_since_update <= (c.max_age if s.confirmed else c.max_age_tentative)
+        ]
+        for di in high.tolist():
+            if di in used_d or scores[di] < c.start_score:
+                continue
+            s = self._new_track(boxes[di], detections[di])
+            s.det_index = di
+            if det_hists is not None:
+                s.hist = det_hists[di]
+            self._tracks.append(s)
+
+        return [self._public(s) for s in self._tracks if s.confirmed and s.time_since_update <= c.report_coasting]
+
+    # ------------------------------------------------------------------ internals
+    def _validate(self, detections: Sequence[Detection]) -> tuple[np.ndarray, np.ndarray]:
+        if isinstance(detections, Detection) or not isinstance(detections, Sequence):
+            raise TypeError(f"Tracker.update expects a list of Detection, got {type(detections).__name__}")
+        n = len(detections)
+        boxes = np.empty((n, 4))
+        scores = np.empty(n)
+        for i, d in enumerate(detections):
+            if not isinstance(d, Detection):
+                raise TypeError(f"Tracker.update: detections[{i}] is a {type(d).__name__}, expected a Detection")
+            b = np.asarray(d.box, dtype=float)
+            if b.shape != (4,) or not np.all(np.isfinite(b)):
+                raise ValueError(
+                    f"Tracker.update: detections[{i}].box must be 4 finite numbers x1,y1,x2,y2, got {d.box!r}"
+                )
+            if not (b[2] > b[0] and b[3] > b[1]):
+                raise ValueError(f"Tracker.update: detections[{i}].box must have x2 > x1 and y2 > y1, got {b.tolist()}")
+            sc = float(d.score)
+            if not np.isfinite(sc):
+                raise ValueError(f"Tracker.update: detections[{i}].score must be finite, got {d.score!r}")
+            boxes[i] = b
+            scores[i] = sc
+        return boxes, scores
+
+    def _steps(self, t: float | None) -> int:
+        """Number of nominal frame intervals since the previous update (1 without timestamps)."""
+        if t is None:
+            if self._t_last is not None:
+                raise ValueError("Tracker.update: t is missing; give a timestamp on every frame or on none")
+            return 1
+        t = float(t)
+        if not np.isfinite(t):
+            raise ValueError(f"Tracker.update: t must be a finite time in seconds, got {t}")
+        if self._t_last is None:
+            self._t_last = t
+            return 1
+        dt = t - self._t_last
+        if dt <= 0:
+            raise ValueError(f"Tracker.update: timestamps must increase, got t={t} after t={self._t_last}")
+        self._t_last = t
+        if self._dt_nominal is None:
+            self._dt_nominal = dt
+        elif self.config.frame_dt is None and dt < 1.5 * self._dt_nominal:
+            # Learn the nominal interval from regular steps only (jitter, not drops).
+            self._dt_nominal = 0.9 * self._dt_nominal + 0.1 * dt if dt > 0.5 * self._dt_nominal else dt
+        return max(1, int(round(dt / self._dt_nominal)))
+
+    def _noise_scale(self, s: _TrackState) -> float:
+        return max(float(s.kf.x[3]), 1.0) ** 2
+
+    def _predict(self, s: _TrackState, steps: int) -> None:
+        kf = s.kf
+        if kf.x[2] + steps * kf.x[6] <= 1.0:  # size would collapse: freeze the size change
+            kf.x[6] = 0.0
+        if kf.x[3] + steps * kf.x[7] <= 1.0:
+            kf.x[7] = 0.0
+        F = self._F_cache.get(steps)
+        if F is None:
+            F = np.eye(8)
+            F[:4, 4:] = steps * np.eye(4)
+            self._F_cache[steps] = F
+        kf.predict(F=F, Q=self._Q_unit * (self._noise_scale(s) * steps))
+
+    def _correct(self, s: _TrackState, box: np.ndarray, det: Detection) -> None:
+        z = _box_to_z(box)
+        s.kf.update(z, R=self._R_unit * (z[3] ** 2))
+        s.hits += 1
+        s.time_since_update = 0
+        s.score = float(det.score)
+        s.contour = det.contour
+        s.cls_votes[det.cls] += 1
+        if not s.confirmed and s.hits >= self.config.min_hits:
+            s.confirmed = True
+
+    def _new_track(self, box: np.ndarray, det: Detection) -> _TrackState:
+        z = _box_to_z(box)
+        kf = KalmanFilter(dim_x=8, dim_z=4)
+        kf.H = self._H.copy()
+        kf.x = np.r_[z, np.zeros(4)]
+        h = z[3]
+        c = self.config
+        # Unknown velocity at birth: wide prior so the second hit sets it almost entirely.
+        kf.P = np.diag(np.r_[np.full(4, (2 * c.meas_noise * h) ** 2), np.full(4, (10 * c.vel_noise * h) ** 2)])
+        s = _TrackState(
+            id=self._next_id, kf=kf, cls_votes=Counter({det.cls: 1}), score=float(det.score), contour=det.contour
+        )
+        s.confirmed = c.min_hits <= 1
+        self._next_id += 1
+        return s
+
+    @staticmethod
+    def _assign(cost: np.ndarray, allowed: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+        if cost.size == 0:
+            return np.zeros(0, dtype=int), np.zeros(0, dtype=int)
+        r, c = linear_sum_assignment(np.where(allowed, cost, _BIG))
+        ok = allowed[r, c]
+        return r[ok], c[ok]
+
+    def _public(self, s: _TrackState) -> Track:
+        return Track(
+            id=s.id,
+            box=s.box(),
+            cls=s.cls_votes.most_common(1)[0][0],
+            score=s.score,
+            contour=s.contour,
+            hits=s.hits,
+            age=s.age,
+            time_since_update=s.time_since_update,
+            confirmed=s.confirmed,
+            extra={"det_index": s.det_index, "velocity_px": s.kf.x[4:6].copy()},
+        )

@@ -1,0 +1,308 @@
+"""Surrogate safety measures and the danger map against answers known exactly from the kinematics."""
+
+from __future__ import annotations
+
+import itertools
+
+import numpy as np
+import pytest
+from scipy.special import ndtr
+
+from service.danger import DangerAnalyzer
+from service.danger_config import DangerConfig
+from service.danger_map import combine_danger, danger_map, occupancy_windows
+from service.safety import (
+    CONFLICT_TYPES,
+    PetTracker,
+    VehicleBatch,
+    box_footprint,
+    conflict_type,
+    pair_measures,
+)
+
+L, W = 4.5, 1.8
+
+
+def batch(pos, vel, heading=None, length=L, width=W, **kw) -> VehicleBatch:
+    pos = np.asarray(pos, dtype=float)
+    vel = np.asarray(vel, dtype=float)
+    hd = np.zeros(len(pos)) if heading is None else np.asarray(heading, dtype=float)
+    fp = np.stack([box_footprint(p, length, width, h) for p, h in zip(pos, hd, strict=True)])
+    return VehicleBatch.from_kinematics(np.arange(1, len(pos) + 1), pos, vel, fp, **kw)
+
+
+def rotate(b: VehicleBatch, angle: float, centre=(7.0, -3.0)) -> VehicleBatch:
+    c, s = np.cos(angle), np.sin(angle)
+    r = np.array([[c, -s], [s, c]])
+    o = np.asarray(centre)
+    return VehicleBatch.from_kinematics(
+        b.ids, (b.pos - o) @ r.T + o, b.vel @ r.T, (b.footprint - o) @ r.T + o, horizons=b.horizons
+    )
+
+
+# --------------------------------------------------------------------------- TTC / DRAC
+
+
+def test_rear_end_ttc_and_drac_are_exact():
+    # follower at 20 m/s, leader 20 m ahead (centres) at 10 m/s: gap 15.5 m, closing 10 m/s
+    b = batch([[0, 0], [20, 0]], [[20, 0], [10, 0]])
+    m = pair_measures(b)
+    assert m.gap[0, 1] == pytest.approx(15.5)
+    assert m.ttc[0, 1] == pytest.approx(1.55)
+    assert m.ttc[1, 0] == pytest.approx(1.55)
+    assert m.drac[0, 1] == pytest.approx(10.0**2 / (2 * 15.5))
+    assert m.closing[0, 1] == pytest.approx(10.0)
+    assert m.delta_v[0, 1] == pytest.approx(10.0)
+    assert CONFLICT_TYPES[int(conflict_type(m.angle[0, 1]))] == "rear_end"
+
+
+def test_ttc_does_not_depend_on_the_road_frame_orientation():
+    b = batch([[0, 0], [20, 0.4]], [[20, 0], [10, 0]])
+    for angle in (0.3, 1.1, 2.5):
+        m = pair_measures(rotate(b, angle))
+        assert m.ttc[0, 1] == pytest.approx(1.55)
+        assert m.drac[0, 1] == pytest.approx(100 / 31)
+
+
+@pytest.mark.parametrize(
+    "vel",
+    [
+        [[10, 0], [20, 0]],  # leader faster: diverging
+        [[15, 0], [15, 0]],  # same speed: never closing
+        [[-5, 0], [10, 0]],  # opposite ways, apart
+        [[0, 0], [0, 0]],  # both standing
+    ],
+)
+def test_ttc_is_undefined_not_zero_when_not_closing(vel):
+    m = pair_measures(batch([[0, 0], [20, 0]], vel))
+    assert np.isinf(m.ttc[0, 1]) and m.ttc[0, 1] > 0
+    assert np.isnan(m.drac[0, 1])
+
+
+def test_ttc_undefined_when_paths_miss_in_adjacent_lanes():
+    # closing longitudinally, but one lane apart (3.5 m): they pass, they never touch
+    m = pair_measures(batch([[0, 0], [20, 3.5]], [[25, 0], [10, 0]]))
+    assert np.isinf(m.ttc[0, 1])
+
+
+def test_crossing_ttc_is_the_first_contact_of_the_boxes():
+    # A along +x at 10 m/s; B along +y at 10 m/s from (10, -12).  B's front (y = -9.75) reaches
+    # A's side (y = -0.9) after 0.885 s, when B spans x in [0.25, 2.05], inside A's [-2.25, 2.25].
+    # (B's side reaching A's front at 0.685 s misses: B is then still at y <= -2.9.)
+    b = batch([[0, 0], [10, -12]], [[10, 0], [0, 10]], heading=[0, np.pi / 2])
+    m = pair_measures(b)
+    assert m.ttc[0, 1] == pytest.approx(0.885)
+    assert m.angle[0, 1] == pytest.approx(90.0)
+    assert CONFLICT_TYPES[int(conflict_type(m.angle[0, 1]))] == "crossing"
+
+
+def test_conflict_type_by_angle():
+    assert [CONFLICT_TYPES[int(k)] for k in conflict_type(np.array([0, 29.9, 30, 60, 85, 85.1, 180]))] == [
+        "rear_end",
+        "rear_end",
+        "lane_change",
+        "lane_change",
+        "lane_change",
+        "crossing",
+        "crossing",
+    ]
+
+
+def test_ttc_zero_in_contact_only_while_approaching():
+    approaching = pair_measures(batch([[0, 0], [4.4, 0]], [[20, 0], [10, 0]]))
+    separating = pair_measures(batch([[0, 0], [4.4, 0]], [[10, 0], [20, 0]]))
+    assert approaching.gap[0, 1] == 0 and approaching.ttc[0, 1] == 0
+    assert np.isinf(separating.ttc[0, 1])
+
+
+def test_ttc_beyond_horizon_is_undefined():
+    cfg = DangerConfig(ttc_horizon_s=2.0)
+    m = pair_measures(batch([[0, 0], [40, 0]], [[20, 0], [10, 0]]), cfg)  # true TTC 3.55 s
+    assert np.isinf(m.ttc[0, 1])
+    assert pair_measures(batch([[0, 0], [40, 0]], [[20, 0], [10, 0]])).ttc[0, 1] == pytest.approx(3.55)
+
+
+# --------------------------------------------------------------------------- headway
+
+
+def test_time_headway_follower_to_leader_rear_in_the_same_lane():
+    # follower 25 m/s, leader 19.5 m ahead (gap 15 m) slightly offset in its lane; another car in
+    # the next lane nearer; a slow car far ahead.
+    b = batch([[0, 0], [19.5, 0.4], [8, 3.5], [60, 0]], [[25, 0], [25, 0], [25, 0], [5, 0]])
+    m = pair_measures(b)
+    assert m.headway[0, 1] == pytest.approx(15.0 / 25.0)
+    assert m.leader[0] == 1
+    assert np.isinf(m.headway[0, 2])  # adjacent lane
+    assert m.headway[1, 3] == pytest.approx((60 - 19.5 - 4.5) / 25.0)
+    assert np.isinf(m.headway[1, 0])  # the leader does not follow its follower
+    assert m.leader[3] == -1  # too slow for headway to count (5 m/s < 30 km/h)
+
+
+# --------------------------------------------------------------------------- PET
+
+
+def test_post_encroachment_time_of_a_crossing():
+    # A drives +y through the crossing at 10 m/s, B drives +x 1.0 s after A has left it.
+    # Continuous PET at point (x, y) of the conflict area: (x - y + 11.8) / 10, least at the
+    # corner (-0.9, 0.9): 1.0 s.  The grid samples cell centres and frames, so allow a cell and
+    # two frames of slack (both only lengthen it).
+    cfg = DangerConfig()
+    pet = PetTracker(cfg)
+    dt = 0.02
+    events = []
+    for k in range(200):
+        t = k * dt
+        b = batch([[0, -10 + 10 * t], [-26.3 + 10 * t, 0]], [[0, 10], [10, 0]], heading=[np.pi / 2, 0])
+        events += pet.update(t, b)
+    assert events, "a PET should be measured"
+    best = min(events, key=lambda e: e.pet_s)
+    assert (best.first, best.second) == (1, 2)
+    slack = cfg.pet_cell_m * np.sqrt(2) / 10 + 2 * dt
+    assert 1.0 <= best.pet_s <= 1.0 + slack
+    assert best.angle_deg == pytest.approx(90.0)
+    assert abs(best.location[0]) < 1.0 and abs(best.location[1]) < 1.0
+
+
+# --------------------------------------------------------------------------- danger map
+
+
+def _brute_force(p: np.ndarray) -> np.ndarray:
+    """P(>= 2 occupied) by enumerating every occupancy pattern."""
+    out = np.zeros(p.shape[1:])
+    for pattern in itertools.product((0, 1), repeat=len(p)):
+        if sum(pattern) >= 2:
+            out += np.prod([pk if z else 1 - pk for pk, z in zip(p, pattern, strict=True)], axis=0)
+    return out
+
+
+def test_combine_danger_equals_the_formula():
+    rng = np.random.default_rng(3)
+    p = rng.uniform(0, 1, size=(5, 7))
+    p[:, 0] = [1.0, 0.3, 0, 0, 0]  # one certain: danger = P(another) = 0.3
+    p[:, 1] = [1.0, 1.0, 0.2, 0, 0]  # two certain: 1
+    p[:, 2] = [1.0, 0, 0, 0, 0]  # a single vehicle, certain: 0
+    p[:, 3] = [0.5, 0.5, 0.5, 0, 0]  # 1 - 1/8 - 3/8
+    p[:, 4] = [1e-9, 1e-9, 0, 0, 0]  # tiny: 1e-18, not round-off noise
+    d = combine_danger(p)
+    np.testing.assert_allclose(d, _brute_force(p), rtol=1e-9, atol=1e-15)
+    assert d[0] == pytest.approx(0.3) and d[1] == 1.0 and d[2] == 0.0 and d[3] == pytest.approx(0.5)
+    assert d[4] == pytest.approx(1e-18, rel=1e-6)
+
+
+def test_sharp_footprints_overlap_gives_certain_danger_on_the_overlap_only():
+    # 4 x 2 m boxes on cell edges, predictions with zero spread that overlap by 1 m at 1 s.
+    cfg = DangerConfig(cell_m=0.25)
+    fp = np.stack([box_footprint([2.0, 1.0], 4, 2), box_footprint([12.0, 1.0], 4, 2)])
+    b = VehicleBatch.from_kinematics([1, 2], [[2, 1], [12, 1]], [[10, 0], [3, 0]], fp, horizons=[1.0], sigma0_m=0.0)
+    b.pred_cov[:] = 0.0
+    res = danger_map(b, cfg, keep_grid=True)
+    g = res.grid
+    assert res.peak[0] == 1.0
+    # overlap: follower spans [10, 14] and leader [13, 17] at 1 s: x in [13, 14], y in [0, 2]
+    assert g.danger.sum() * cfg.cell_m**2 == pytest.approx(1.0 * 2.0)
+    rows, cols = np.nonzero(g.danger)
+    xs = g.origin[0] + (cols + 0.5) * g.cell
+    ys = g.origin[1] + (rows + 0.5) * g.cell
+    assert xs.min() > 13 and xs.max() < 14 and ys.min() > 0 and ys.max() < 2
+    assert set(np.unique(g.danger)) <= {0.0, 1.0}
+    [pred] = res.predictions
+    assert pred.pair == (1, 2) and pred.horizon_s == 1.0 and pred.danger == 1.0
+    assert 13 < pred.location[0] < 14
+
+
+def test_three_vehicles_on_one_cell_follow_the_formula():
+    # Three 0.25 m squares (one cell each) on the same cell, each blurred so its peak is known.
+    cfg = DangerConfig(cell_m=0.25)
+    sq = np.stack([box_footprint([0.125, 0.125], 0.25, 0.25)] * 3)
+    covs = np.stack([np.eye(2) * s**2 for s in (0.0, 0.3, 0.6)])
+    p, i0 = occupancy_windows(sq, covs, cfg)
+    # the window of each vehicle is centred on the same cell: read every p at it
+    peaks = np.array([pk[0 - i[1], 0 - i[0]] for pk, i in zip(p, i0, strict=True)])
+    assert peaks[0] == pytest.approx(1.0)
+    b = VehicleBatch.from_kinematics([1, 2, 3], np.full((3, 2), 0.125), np.zeros((3, 2)), sq, horizons=[0.5])
+    b.pred_cov[:, 0] = covs
+    res = danger_map(b, cfg)
+    # a certain occupant plus two uncertain ones: P(at least one of the others) = 1 - (1-p2)(1-p3)
+    assert res.peak[0] == pytest.approx(1 - (1 - peaks[1]) * (1 - peaks[2]), rel=1e-9)
+
+
+@pytest.mark.parametrize("sigma", [0.0, 0.3, 0.6, 1.2])
+def test_occupancy_integrates_to_the_footprint_area_and_matches_the_gaussian(sigma):
+    cfg = DangerConfig(cell_m=0.25)
+    fp = box_footprint([10.0, 1.0], 4.0, 2.0)[None]
+    p, i0 = occupancy_windows(fp, np.eye(2)[None] * sigma**2, cfg)
+    assert p.sum() * cfg.cell_m**2 == pytest.approx(8.0, rel=1e-4)
+    if sigma > 0:
+        # axis-aligned box x isotropic Gaussian: product of normal-CDF differences
+        x = (i0[0, 0] + np.arange(p.shape[2]) + 0.5) * cfg.cell_m
+        y = (i0[0, 1] + np.arange(p.shape[1]) + 0.5) * cfg.cell_m
+        px = ndtr((x - 8.0) / sigma) - ndtr((x - 12.0) / sigma)
+        py = ndtr((y - 0.0) / sigma) - ndtr((y - 2.0) / sigma)
+        np.testing.assert_allclose(p[0], py[:, None] * px[None, :], atol=0.02)
+
+
+def test_correlated_covariance_adds_to_the_footprint_spread():
+    # Convolution adds covariances: the map's second moments are the raster's plus pred_cov.
+    cfg = DangerConfig(cell_m=0.25)
+    fp = box_footprint([0.0, 0.0], 4.0, 2.0, heading=0.4)[None]
+    cov = np.array([[[1.0, 0.6], [0.6, 0.8]]])
+    p0, i00 = occupancy_windows(fp, np.zeros((1, 2, 2)), cfg)
+    p1, i01 = occupancy_windows(fp, cov, cfg)
+
+    def moments(p, i0):
+        y, x = np.mgrid[: p.shape[1], : p.shape[2]]
+        pts = np.stack([(x + i0[0, 0] + 0.5) * cfg.cell_m, (y + i0[0, 1] + 0.5) * cfg.cell_m], -1)
+        w = p[0] / p[0].sum()
+        mu = np.einsum("ij,ijk->k", w, pts)
+        d = pts - mu
+        return mu, np.einsum("ij,ijk,ijl->kl", w, d, d)
+
+    mu0, c0 = moments(p0, i00)
+    mu1, c1 = moments(p1, i01)
+    np.testing.assert_allclose(mu1, mu0, atol=1e-3)
+    np.testing.assert_allclose(c1, c0 + cov[0], atol=0.03)
+
+
+def test_danger_map_predicts_a_rear_end_contact_ahead_of_time():
+    # follower 20 m/s, leader 10 m/s, gap 9.5 m: contact in 0.95 s
+    b = batch([[0, 0], [14, 0]], [[20, 0], [10, 0]])
+    res = danger_map(b, DangerConfig())
+    [pred] = res.predictions
+    assert pred.pair == (1, 2)
+    assert pred.horizon_s == 1.0  # the first horizon after the contact
+    assert list(res.horizons) == [0.12, 0.24, 0.5, 1.0]  # up to map_max_horizon_s
+    assert res.peak[res.horizons <= 0.5].max() < 0.05  # nothing yet at 0.5 s
+
+
+def test_steady_flow_has_no_danger():
+    # three lanes, 1.5 s headway at 90 km/h, uncertainty growing with the horizon
+    pos = [[x, y] for y in (0.0, 3.5, 7.0) for x in (0.0, 37.5, 75.0)]
+    vel = [[25.0, 0.0]] * len(pos)
+    res = danger_map(batch(pos, vel), DangerConfig())
+    assert res.predictions == []
+    assert res.max_danger < 0.05
+
+
+def test_analyzer_bundles_the_frame_and_refuses_time_going_back():
+    an = DangerAnalyzer()
+    b = batch([[0, 0], [20, 0]], [[20, 0], [10, 0]])
+    fm = an.update(0, 0.0, b)
+    assert fm.pairs.ttc[0, 1] == pytest.approx(1.55)
+    with pytest.raises(ValueError, match="backwards"):
+        an.update(1, -0.1, b)
+
+
+def test_bad_batch_shapes_are_refused_with_the_expected_shape():
+    with pytest.raises(ValueError, match=r"footprint: expected shape \(2, 4, 2\)"):
+        VehicleBatch.from_kinematics([1, 2], np.zeros((2, 2)), np.zeros((2, 2)), np.zeros((2, 3, 2)))
+    with pytest.raises(ValueError, match="unique"):
+        batch([[0, 0], [20, 0]], [[1, 0], [1, 0]]).__class__.from_kinematics(
+            [1, 1], np.zeros((2, 2)), np.zeros((2, 2)), np.zeros((2, 4, 2))
+        )
+
+
+def test_danger_config_refuses_unknown_names_and_inconsistent_angles():
+    with pytest.raises(ValueError, match="ttc_sec"):
+        DangerConfig.model_validate({"ttc_sec": 2.0})
+    with pytest.raises(ValueError, match="crossing_min_deg"):
+        DangerConfig(rear_end_max_deg=60, crossing_min_deg=50)

@@ -1,0 +1,325 @@
+"""Alert logic on scripted kinematic scenes whose right answers are known from the script."""
+
+from __future__ import annotations
+
+import csv
+import io
+import json
+import math
+from collections.abc import Callable
+from pathlib import Path
+
+import numpy as np
+import pytest
+
+from service.danger_config import DangerConfig
+from service.events import SSAM_COLUMNS, EventEngine, HotspotMap
+from service.safety import VehicleBatch, box_footprint
+from service.schemas import Alert
+
+L, W = 4.5, 1.8
+DT = 0.04  # 25 fps
+
+# A scene maps time to rows of (id, x, y, vx, vy, ax, ay): exact kinematics, as a perfect tracker sees them.
+Scene = Callable[[float], list[tuple[float, ...]]]
+
+
+def make_batch(rows: list[tuple[float, ...]], n_obs: int, predict_acc: bool = True) -> VehicleBatch:
+    arr = np.asarray(rows, dtype=float).reshape(-1, 7)
+    ids, pos, vel, acc = arr[:, 0].astype(int), arr[:, 1:3], arr[:, 3:5], arr[:, 5:7]
+    heading = np.array([math.atan2(v[1], v[0]) if np.hypot(*v) > 0.1 else 0.0 for v in vel])
+    fp = np.stack([box_footprint(p, L, W, h) for p, h in zip(pos, heading, strict=True)]).reshape(-1, 4, 2)
+    return VehicleBatch.from_kinematics(ids, pos, vel, fp, n_obs=n_obs, acc=acc if predict_acc else None)
+
+
+def run(scene: Scene, duration: float, cfg: DangerConfig | None = None, **kw) -> tuple[list[Alert], EventEngine]:
+    engine = EventEngine(cfg or DangerConfig(), camera="cam1")
+    alerts: list[Alert] = []
+    for k in range(int(round(duration / DT)) + 1):
+        t = k * DT
+        alerts += engine.step(k, t, make_batch(scene(t), n_obs=k + 1, **kw))
+    return alerts, engine
+
+
+def of(alerts: list[Alert], kind: str) -> list[Alert]:
+    return [a for a in alerts if a.type == kind]
+
+
+# --------------------------------------------------------------------------- scripted scenes
+
+T_CONTACT = 20.0 / 15.0  # rear-end: 20 m bumper gap closed at 15 m/s
+
+
+def rear_end(t: float) -> list[tuple[float, ...]]:
+    """Follower (1) at 25 m/s hits leader (2) at 10 m/s; both then brake together at 7 m/s² to a stop."""
+    if t < T_CONTACT:
+        return [(1, 25 * t, 0, 25, 0, 0, 0), (2, 24.5 + 10 * t, 0, 10, 0, 0, 0)]
+    tau = t - T_CONTACT
+    t_stop = 17.5 / 7.0
+    tau_m = min(tau, t_stop)
+    x2 = 24.5 + 10 * T_CONTACT + 17.5 * tau_m - 3.5 * tau_m**2
+    v = max(0.0, 17.5 - 7 * tau)
+    a = -7.0 if v > 0 else 0.0
+    return [(1, x2 - L + 0.3, 0, v, 0, a, 0), (2, x2, 0, v, 0, a, 0)]
+
+
+def near_miss(t: float) -> list[tuple[float, ...]]:
+    """Follower at 25 m/s brakes at 6 m/s² from 0.5 s down to the leader's 10 m/s; closest gap 4.25 m."""
+    if t < 0.5:
+        x1, v1, a1 = 25 * t, 25.0, 0.0
+    elif t < 3.0:
+        tau = t - 0.5
+        x1, v1, a1 = 12.5 + 25 * tau - 3 * tau**2, 25 - 6 * tau, -6.0
+    else:
+        x1, v1, a1 = 12.5 + 25 * 2.5 - 3 * 2.5**2 + 10 * (t - 3.0), 10.0, 0.0
+    return [(1, x1, 0, v1, 0, a1, 0), (2, 35 + 10 * t, 0, 10, 0, 0, 0)]
+
+
+def min_gap_near_miss() -> float:
+    ts = np.arange(0, 6, 0.001)
+    return min(near_miss(t)[1][1] - near_miss(t)[0][1] - L for t in ts)
+
+
+def steady(t: float) -> list[tuple[float, ...]]:
+    """Three lanes at 90, 100, 110 km/h with 2 s headways: ordinary free flow, nothing to report."""
+    rows = []
+    vid = 1
+    for lane, kmh in enumerate((90.0, 100.0, 110.0)):
+        v = kmh / 3.6
+        for k in range(4):
+            rows.append((vid, (-k * 2.0 * v + v * t) % 240.0 - 40.0, 3.5 * lane, v, 0, 0, 0))
+            vid += 1
+    return rows
+
+
+# --------------------------------------------------------------------------- crashes
+
+
+def test_rear_end_contact_is_detected_once_and_updated_not_repeated():
+    alerts, _ = run(rear_end, 6.0)
+    crash = of(alerts, "crash_detected")
+    assert crash, "the crash must be detected"
+    assert len({a.id for a in crash}) == 1
+    assert [a.update for a in crash] == list(range(len(crash)))
+    first = crash[0]
+    assert first.vehicles == [1, 2]
+    assert T_CONTACT <= first.t <= T_CONTACT + 0.5
+    assert first.measures["delta_v_kmh"] == pytest.approx(15 * 3.6)
+    assert first.measures["impact_decel_mps2"] >= 4.5
+    assert first.severity >= 0.6
+    assert first.id.startswith("cam1:crash_detected:1-2:")
+
+
+def test_rear_end_crash_is_predicted_at_least_half_a_second_before_contact():
+    alerts, _ = run(rear_end, 3.0)
+    pred = of(alerts, "crash_predicted")
+    assert pred and pred[0].vehicles == [1, 2]
+    assert pred[0].t <= T_CONTACT - 0.5
+    assert pred[0].measures["horizon_s"] <= 1.0
+    # the predicted place is where the follower's front meets the leader: x = 25 · T_CONTACT + L / 2
+    assert abs(pred[0].location_m[0] - (25 * T_CONTACT + L / 2)) < L
+    conflict = of(alerts, "conflict")
+    assert conflict and conflict[0].t < pred[0].t  # TTC < 1.5 s comes before the map's 1 s horizon
+
+
+def test_crash_predicted_with_constant_velocity_predictions_too():
+    alerts, _ = run(rear_end, 3.0, predict_acc=False)
+    pred = of(alerts, "crash_predicted")
+    assert pred and pred[0].t <= T_CONTACT - 0.5
+
+
+def test_near_miss_is_a_conflict_but_no_crash():
+    assert min_gap_near_miss() == pytest.approx(4.25, abs=1e-3)
+    alerts, engine = run(near_miss, 6.0)
+    conflict = of(alerts, "conflict")
+    assert conflict and len({a.id for a in conflict}) == 1
+    assert not of(alerts, "crash_detected")
+    assert not of(alerts, "crash_predicted")
+    # the SSAM record holds the extremes: least TTC and largest DRAC over the frames
+    ts = np.arange(0, 6.0 + 1e-9, DT)
+
+    def exact(t):
+        (_, x1, _, v1, *_), (_, x2, _, v2, *_) = near_miss(t)
+        gap, closing = x2 - x1 - L, v1 - v2
+        return (gap / closing, closing**2 / (2 * gap)) if closing > 0.05 else (math.inf, 0.0)
+
+    ttc_min = min(exact(t)[0] for t in ts)
+    drac_max = max(exact(t)[1] for t in ts)
+    rows = list(csv.DictReader(io.StringIO(engine.ssam_csv())))
+    assert len(rows) == 1
+    row = rows[0]
+    assert tuple(row) == SSAM_COLUMNS
+    assert float(row["ttc_s"]) == pytest.approx(ttc_min, abs=1e-3)
+    assert float(row["drac_mps2"]) == pytest.approx(drac_max, abs=1e-3)
+    assert row["conflict_type"] == "rear_end"
+    assert float(row["max_speed_kmh"]) == pytest.approx(90.0, abs=0.01)
+    assert {row["vehicle_a"], row["vehicle_b"]} == {"1", "2"}
+
+
+def test_momentary_box_overlaps_between_adjacent_lanes_raise_no_crash():
+    # neighbours 2.0 m apart (0.2 m clear); every second the 3D box of one jumps 0.3 m sideways
+    # for a frame, as box noise does, and the footprints overlap.
+    def scene(t):
+        k = int(round(t / DT))
+        y2 = 1.7 if k % 25 == 0 else 2.0
+        return [(1, 27 * t, 0, 27, 0, 0, 0), (2, 5 + 25 * t, y2, 25, 0, 0, 0)]
+
+    alerts, _ = run(scene, 6.0)
+    assert not of(alerts, "crash_detected")
+    assert not of(alerts, "conflict")
+
+
+def test_steady_flow_raises_nothing():
+    alerts, _ = run(steady, 20.0)
+    assert alerts == []
+
+
+def test_standing_queue_raises_nothing():
+    # five cars standing 1 m apart with velocity noise of a tracker (±0.2 m/s)
+    rng = np.random.default_rng(1)
+
+    def scene(t):
+        v = rng.normal(0, 0.2, size=(5, 2))
+        return [(i + 1, i * (L + 1.0), 0, v[i, 0], v[i, 1], 0, 0) for i in range(5)]
+
+    alerts, _ = run(scene, 10.0)
+    assert alerts == []
+
+
+# --------------------------------------------------------------------------- single vehicles
+
+
+def test_stopped_vehicle_amid_moving_traffic_is_reported_within_5_s():
+    # vehicle 1 brakes to a stop at t = 2 s in lane 0; traffic keeps passing in lane 1 at 90 km/h
+    def scene(t):
+        if t < 2.0:
+            x1, v1, a1 = 40 + 10 * t - 2.5 * t**2, 10 - 5 * t, -5.0
+        else:
+            x1, v1, a1 = 50.0, 0.0, 0.0
+        rows = [(1, x1, 0, v1, 0, a1, 0)]
+        for k in range(6):
+            rows.append((10 + k, (25 * t + 50 * k) % 300 - 100, 3.5, 25, 0, 0, 0))
+        return rows
+
+    alerts, _ = run(scene, 15.0)
+    stopped = of(alerts, "stopped_vehicle")
+    assert stopped and {a.vehicles[0] for a in stopped} == {1}
+    assert len({a.id for a in stopped}) == 1
+    t_stop = 2.0 - 2.0 / 3.6 / 5.0  # below 2 km/h from here on
+    assert stopped[0].t - t_stop <= 5.0
+    assert stopped[0].location_m == pytest.approx((50.0, 0.0))
+    assert not of(alerts, "crash_detected")
+
+
+def test_a_jam_where_nothing_moves_is_no_stopped_vehicle():
+    alerts, _ = run(lambda t: [(i + 1, 8.0 * i, 3.5 * (i % 2), 0, 0, 0, 0) for i in range(6)], 15.0)
+    assert alerts == []
+
+
+def test_cars_queued_behind_a_stopped_car_are_not_each_reported():
+    # a broken-down car (1) and two cars waiting behind it (2, 3); traffic passes in lane 1
+    def scene(t):
+        rows = [(1, 60.0, 0, 0, 0, 0, 0), (2, 53.0, 0, 0, 0, 0, 0), (3, 46.0, 0, 0, 0, 0, 0)]
+        rows += [(10 + k, (25 * t + 50 * k) % 300 - 100, 3.5, 25, 0, 0, 0) for k in range(6)]
+        return rows
+
+    alerts, _ = run(scene, 8.0)
+    assert {a.vehicles[0] for a in of(alerts, "stopped_vehicle")} == {1}
+
+
+def test_speeding_against_the_camera_limit_with_tolerance():
+    def scene(t):
+        return [(1, 100 / 3.6 * t, 0, 100 / 3.6, 0, 0, 0), (2, 84 / 3.6 * t, 3.5, 84 / 3.6, 0, 0, 0)]
+
+    alerts, _ = run(scene, 4.0, DangerConfig(speed_limit_kmh=80))
+    sp = of(alerts, "speeding")
+    assert sp and {a.vehicles[0] for a in sp} == {1}  # 84 km/h is within the 5 km/h tolerance
+    assert sp[0].t >= 1.0 - 1e-9  # sustained for a second first
+    assert sp[0].measures["speed_kmh"] == pytest.approx(100.0)
+    assert sp[0].severity == pytest.approx(20 / 40)
+    assert of(run(scene, 4.0)[0], "speeding") == []  # no limit configured: no speeding alerts
+
+
+def test_close_following_sustained_and_updated():
+    # follower 0.6 s behind its leader at 90 km/h for 12 s; one at 1.5 s in the next lane
+    v = 25.0
+
+    def scene(t):
+        return [
+            (1, v * t, 0, v, 0, 0, 0),
+            (2, v * t + L + 0.6 * v, 0, v, 0, 0, 0),
+            (3, v * t, 3.5, v, 0, 0, 0),
+            (4, v * t + L + 1.5 * v, 3.5, v, 0, 0, 0),
+        ]
+
+    alerts, _ = run(scene, 12.0)
+    cf = of(alerts, "close_following")
+    assert cf and all(a.vehicles == [1, 2] for a in cf)
+    assert len({a.id for a in cf}) == 1
+    assert cf[0].t >= 2.0 - 1e-9
+    assert cf[0].measures["headway_s"] == pytest.approx(0.6)
+    assert cf[0].severity == pytest.approx(0.4)
+    # the open incident is re-sent every update_period_s (5 s) with the next update number
+    assert [a.update for a in cf] == list(range(len(cf))) and len(cf) >= 2
+    assert cf[1].t - cf[0].t == pytest.approx(5.0, abs=DT)
+    assert alerts == cf
+
+
+def test_incident_closes_after_a_quiet_period_and_a_new_one_gets_a_new_id():
+    cfg = DangerConfig(speed_limit_kmh=80, incident_close_s=1.0)
+
+    def scene(t):
+        fast = t < 2.0 or t > 5.0
+        v = (100 if fast else 70) / 3.6
+        return [(1, v * t, 0, v, 0, 0, 0)]
+
+    sp = of(run(scene, 8.0, cfg)[0], "speeding")
+    assert len({a.id for a in sp}) == 2
+    assert [a.update for a in sp] == [0, 0]
+
+
+# --------------------------------------------------------------------------- hot spots, export
+
+
+def test_hotspots_accumulate_close_calls_and_round_trip_json():
+    hm = HotspotMap(cell_m=2.0)
+    for _ in range(3):
+        hm.add((10.5, 1.0), "conflict", 0.5)
+    hm.add((11.9, 1.9), "close_following", 0.2)  # same cell [10, 12) x [0, 2)
+    hm.add((30.0, -3.0), "conflict", 0.9)
+    top = hm.top(2)
+    assert top[0]["x_m"] == 11.0 and top[0]["y_m"] == 1.0 and top[0]["count"] == 4
+    assert top[0]["conflict"] == 3 and top[0]["close_following"] == 1
+    assert top[1]["x_m"] == 31.0 and top[1]["y_m"] == -3.0
+    back = HotspotMap.from_json(json.loads(json.dumps(hm.to_json())))
+    assert back.top(5) == hm.top(5)
+    arr = hm.to_array((0, 40, -4, 4))
+    assert arr.sum() == 5 and arr[2, 5] == 4  # row of y in [0, 2) (third from -4), column of x in [10, 12)
+    with pytest.raises(ValueError, match="finite"):
+        hm.add((math.nan, 0))
+
+
+def test_engine_adds_each_close_call_once_to_the_hotspots(tmp_path: Path):
+    alerts, engine = run(near_miss, 6.0)
+    n_incidents = len({a.id for a in alerts if a.type in ("conflict", "close_following", "crash_predicted")})
+    assert engine.hotspots.total() == n_incidents >= 1
+    path = engine.write_ssam_csv(tmp_path / "conflicts.csv")
+    assert path.read_text().splitlines()[0] == ",".join(SSAM_COLUMNS)
+    data = json.loads(engine.hotspots_json())
+    assert sum(c["count"] for c in data["cells"]) == n_incidents
+
+
+def test_alerts_serialise_to_the_alerts_jsonl_contract():
+    alerts, _ = run(rear_end, 3.0)
+    for a in alerts:
+        line = json.loads(a.model_dump_json())
+        assert {"id", "type", "frame", "t", "vehicles", "location_m", "severity", "measures"} <= set(line)
+        assert all(v is None or math.isfinite(v) for v in line["measures"].values())
+
+
+def test_time_must_not_go_back():
+    engine = EventEngine()
+    b = make_batch([(1, 0, 0, 10, 0, 0, 0)], 5)
+    engine.step(0, 1.0, b)
+    with pytest.raises(ValueError, match="non-decreasing"):
+        engine.step(1, 0.5, b)
