@@ -49,6 +49,17 @@ GROUP = "webhooks"
 REDIS_ERRORS = (redis.exceptions.ConnectionError, redis.exceptions.TimeoutError, OSError)
 
 
+async def stop_task(task: asyncio.Task[None] | None, timeout_s: float = 5.0) -> None:
+    """Cancel ``task`` and wait for it, re-cancelling should a cancellation get lost."""
+    if task is None:
+        return
+    deadline = asyncio.get_running_loop().time() + timeout_s
+    while not task.done() and asyncio.get_running_loop().time() < deadline:
+        task.cancel()
+        with contextlib.suppress(asyncio.CancelledError, asyncio.TimeoutError, Exception):
+            await asyncio.wait_for(asyncio.shield(task), 0.5)
+
+
 def envelope(webhook_id: str, stream_id: str, alert_json: str) -> bytes:
     """The POST body: the alert as stored, wrapped with its stream id (compact JSON)."""
     return f'{{"event":"alert","webhook":"{webhook_id}","stream_id":"{stream_id}","alert":{alert_json}}}'.encode()
@@ -65,15 +76,16 @@ class WebhookDispatcher:
         self._webhooks: tuple[float, list[WebhookConfig]] = (0.0, [])
         self._last_autoclaim = 0.0
         self.task: asyncio.Task[None] | None = None
+        self.stopping = False
 
     def start(self) -> None:
         self.task = asyncio.create_task(self.run(), name="webhook-dispatcher")
 
     async def stop(self) -> None:
-        if self.task is not None:
-            self.task.cancel()
-            with contextlib.suppress(asyncio.CancelledError, Exception):
-                await self.task
+        # The flag as well as cancel(): on Python 3.11 a cancellation that lands while redis-py's read
+        # timeout fires can be swallowed (turned into a timeout), and the loop would just go on.
+        self.stopping = True
+        await stop_task(self.task)
         await self.http.aclose()
 
     async def webhooks(self) -> list[WebhookConfig]:
@@ -86,7 +98,7 @@ class WebhookDispatcher:
     async def run(self) -> None:
         delay = 0.1
         group_ready = False
-        while True:
+        while not self.stopping:
             try:
                 if not group_ready:
                     await self.store.ensure_alert_group(GROUP)

@@ -34,6 +34,7 @@ from fastapi import APIRouter, WebSocket, WebSocketDisconnect
 from fastapi.responses import JSONResponse
 
 from api.auth import ws_principal
+from api.webhook_dispatcher import stop_task
 from service.camera_config import CAMERA_ID_RE
 from service.store import AsyncStore, parse_id
 
@@ -72,6 +73,7 @@ class StreamHub:
         self.last_id: str | None = None
         self.task: asyncio.Task[None] | None = None
         self.on_empty = on_empty
+        self._stop_flag: list[bool] = [False]  # one flag per reader task (see `stop`)
 
     async def subscribe(self) -> tuple[Subscriber, str]:
         """Join; returns the subscriber and the id after which its queue is complete."""
@@ -80,7 +82,8 @@ class StreamHub:
         sub = Subscriber(self.queue_max)
         self.subs.add(sub)
         if self.task is None or self.task.done():
-            self.task = asyncio.create_task(self._run(), name=f"hub:{self.key}")
+            self._stop_flag = [False]
+            self.task = asyncio.create_task(self._run(self._stop_flag), name=f"hub:{self.key}")
         return sub, self.last_id
 
     def unsubscribe(self, sub: Subscriber) -> None:
@@ -88,9 +91,16 @@ class StreamHub:
         if not self.subs and self.on_empty is not None:
             self.on_empty(self)
 
-    async def _run(self) -> None:
+    def halt(self) -> None:
+        """Stop the reader without waiting (the flag too: a cancellation can be lost on Python 3.11)."""
+        self._stop_flag[0] = True
+        if self.task is not None:
+            self.task.cancel()
+            self.task = None
+
+    async def _run(self, stop_flag: list[bool]) -> None:
         delay = 0.05
-        while True:
+        while not stop_flag[0]:
             try:
                 assert self.last_id is not None
                 entries = await self.store.xread(self.key, self.last_id, count=500, block_ms=1000)
@@ -112,11 +122,9 @@ class StreamHub:
                     sub.push(entry)
 
     async def stop(self) -> None:
-        if self.task is not None:
-            self.task.cancel()
-            with contextlib.suppress(asyncio.CancelledError, Exception):
-                await self.task
-            self.task = None
+        self._stop_flag[0] = True
+        await stop_task(self.task)
+        self.task = None
 
 
 class Hubs:
@@ -136,9 +144,7 @@ class Hubs:
         # Per-camera hubs end with their last client (a hub for each camera ever watched would leak).
         if self.hubs.get(hub.key) is hub:
             del self.hubs[hub.key]
-        if hub.task is not None:
-            hub.task.cancel()
-            hub.task = None
+        hub.halt()
 
     async def close(self) -> None:
         for hub in list(self.hubs.values()):

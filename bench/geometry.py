@@ -25,16 +25,21 @@ from service.geometry import image_to_road, road_to_image
 from service.synth.camera import SynthCamera
 
 
-def timed(fn: Callable[[], object], repeat: int, inner: int = 1) -> tuple[float, float]:
-    """(best, median) seconds per call of ``fn``."""
+def timed(fn: Callable[[], object], repeat: int, inner: int = 1) -> tuple[float, float, float]:
+    """(best, median, best CPU) seconds per call of ``fn``.
+
+    The CPU time (this process only) is less disturbed than the wall clock when other work
+    shares the cores; both are printed.
+    """
     fn()  # warm caches and lazy imports
-    runs = []
+    runs, cpu = [], []
     for _ in range(repeat):
-        t0 = time.perf_counter()
+        t0, c0 = time.perf_counter(), time.process_time()
         for _ in range(inner):
             fn()
         runs.append((time.perf_counter() - t0) / inner)
-    return min(runs), statistics.median(runs)
+        cpu.append((time.process_time() - c0) / inner)
+    return min(runs), statistics.median(runs), min(cpu)
 
 
 def traffic_footprints(rng: np.random.Generator, n: int) -> np.ndarray:
@@ -93,25 +98,26 @@ def main() -> None:
         ("road -> image (x, y)", lambda: road_to_image(cal, xy)),
         ("road -> image (x, y, z)", lambda: road_to_image(cal, xyz)),
     ]:
-        best, med = timed(fn, args.repeat)
-        print(f"  {name:<24} {n / best / 1e6:7.1f} M points/s   (median {n / med / 1e6:.1f})")
+        best, med, cpu = timed(fn, args.repeat)
+        print(f"  {name:<24} {n / best / 1e6:7.1f} M points/s   (median {n / med / 1e6:.1f}, CPU {n / cpu / 1e6:.1f})")
 
     fp = traffic_footprints(rng, 50)
-    best, med = timed(lambda: pairwise_gaps(fp), args.repeat, inner=50)
     print("\ngaps, all pairs of 50 vehicles (1225 pairs, target < 1 ms):")
-    print(f"  pairwise_gaps            {best * 1e3:7.3f} ms          (median {med * 1e3:.3f})")
     dense = traffic_footprints(rng, 50) * [0.3, 1.0]  # 50 vehicles in 45 m: many touching
-    best, med = timed(lambda: pairwise_gaps(dense), args.repeat, inner=50)
-    print(f"  jammed (many overlaps)   {best * 1e3:7.3f} ms          (median {med * 1e3:.3f})")
+    for name, f in [("4 lanes, 150 m", fp), ("jammed (many overlaps)", dense)]:
+        best, med, cpu = timed(lambda f=f: pairwise_gaps(f), args.repeat, inner=50)
+        print(f"  {name:<24} {best * 1e3:7.3f} ms          (median {med * 1e3:.3f}, CPU {cpu * 1e3:.3f})")
 
     contours = vehicle_contours(rng, cam, 60)
     assert all(b is not None for b in boxes3d_from_contours(contours, cal)[0])
-    best, med = timed(lambda: [box3d_from_contour(c, cal) for c in contours], args.repeat)
     k = len(contours)
     print(f"\n3D boxes from 1080p contours ({np.mean([len(c) for c in contours]):.0f} points each on average):")
-    print(f"  one call per vehicle     {k / best:9,.0f} boxes/s   (median {k / med:,.0f})")
-    best, med = timed(lambda: boxes3d_from_contours(contours, cal), args.repeat)
-    print(f"  one call per frame ({k})  {k / best:9,.0f} boxes/s   (median {k / med:,.0f})")
+    for name, fn in [
+        ("one call per vehicle", lambda: [box3d_from_contour(c, cal) for c in contours]),
+        (f"one call per frame ({k})", lambda: boxes3d_from_contours(contours, cal)),
+    ]:
+        best, med, cpu = timed(fn, args.repeat)
+        print(f"  {name:<24} {k / best:9,.0f} boxes/s   (median {k / med:,.0f}, CPU {k / cpu:,.0f})")
 
 
 if __name__ == "__main__":

@@ -257,9 +257,9 @@ def cost_tracker(n: int, frames: int = 200, seed: int = 0) -> float:
             Detection(box=np.r_[p[i] - size[i] / 2, p[i] + size[i] / 2], score=float(rng.uniform(0.3, 1.0)), cls="car")
             for i in range(n)
         ]
-        t0 = time.perf_counter()
+        t0 = time.thread_time()
         tr.update(dets, t=f / 25.0)
-        times.append(time.perf_counter() - t0)
+        times.append(time.thread_time() - t0)
     return float(np.median(times[20:]) * 1e3)
 
 
@@ -272,10 +272,10 @@ def cost_kinematics(n: int, model: str, frames: int = 300) -> float:
     for f in range(frames):
         t = f / 25.0
         xy = np.stack([v * t, np.zeros(n)], -1) + rng.normal(0, 0.2, (n, 2))
-        t0 = time.perf_counter()
+        t0 = time.thread_time()
         kin.update(ids, t, xy)
         kin.predict((0.12, 0.24))
-        times.append(time.perf_counter() - t0)
+        times.append(time.thread_time() - t0)
     return float(np.median(times[20:]) * 1e3)
 
 
@@ -288,7 +288,9 @@ def main() -> None:
     ap.add_argument("--synth-seconds", type=float, default=20.0, help="length of each rendered scene")
     args = ap.parse_args()
 
-    print("== per-frame cost (median, ms) ==")
+    # CPU time of this thread (time.thread_time), not wall time: the benchmark machine is shared,
+    # and wall time there mostly measures the neighbours.
+    print("== per-frame cost (median CPU ms of this thread) ==")
     print(f"{'vehicles':>8} {'tracker':>9} {'kin cv':>8} {'kin ca':>8} {'kin smooth':>10} {'kin imm':>8}")
     for n in (10, 30, 100):
         tr = cost_tracker(n)

@@ -27,6 +27,9 @@ def worker(
     reconnect_max: float = typer.Option(10.0, "--reconnect-max", min=0.1, help="cap of the reconnect back-off, s"),
     jpeg_fps: float = typer.Option(5.0, "--jpeg-fps", min=0.0, help="annotated JPEGs per second per camera"),
     decode_threads: int = typer.Option(0, "--decode-threads", min=0, help="FFmpeg decoder threads (0: default)"),
+    cv_threads: int = typer.Option(
+        None, "--cv-threads", min=0, help="OpenCV threads per call (default: one per core; 1 suits many cameras)"
+    ),
     pipeline: str = typer.Option(
         "workers.pipeline_factory:default_pipeline_factory",
         "--pipeline",
@@ -52,6 +55,7 @@ def worker(
             lease_ttl_s=lease_ttl,
             max_cameras=max_cameras,
             jpeg_max_fps=jpeg_fps,
+            cv_threads=cv_threads,
             source=SourceOptions(
                 realtime=not fast,
                 loop=loop,

@@ -45,6 +45,12 @@ from service.geometry import image_to_road
 # sources whose outlines are known to sit inside the object.  (Measured on rasterised box
 # silhouettes at 1080p: median corner error 0.7 px with 0, 1.0 px with 0.25, 1.2 px with 0.5.)
 EDGE_OFFSET_PX = 0.0
+# Relative weight of tangents touching the box's top face in the least squares.  Measured on
+# rasterised silhouettes at 1080p: a car-like body with a cabin (half the length, 0.55 of the
+# height) has its footprint centre off by a median 0.19 m with weight 1, 0.06 m with 0.3,
+# 0.02 m with 0.1; true boxes keep a median corner error of 0.7 px at 1 and 0.3 but their
+# worst case grows below 0.3 (5 px at 0.1).
+TOP_TANGENT_WEIGHT = 0.3
 
 # Corner order: bottom face 0-3, top face 4-7 with 4 above 0; 0-1 along u, 1-2 along v.
 # Entry k gives (x bound, y bound, z bound) indices, 0 = low, 1 = high.
@@ -228,10 +234,10 @@ def _fit_hulls(cal: Calibration, hulls: list[np.ndarray], offset_px: float, batc
     batch.fail(dead, "the tangent lines are not finite; expected a contour of finite pixel positions")
     M[dead] = np.eye(6)[:, :5]  # failed boxes get a harmless system so the batched SVD runs
     rhs[dead] = 0.0
-    import os
-    topw = float(os.environ.get("TOPW", "1"))
-    # tangents touching the top face (z1): bound index 5
-    prior = np.where(bound[..., 1] == 5, topw, 1.0)
+    # Tangents that touch the top face (bound z1) weigh less: real vehicles narrow upwards
+    # (cabin, roof), so their top tangents agree least with a box, and the footprint is
+    # what we measure.  Exact boxes are unaffected (all six equations agree).
+    prior = np.where(bound[..., 1] == 5, TOP_TANGENT_WEIGHT, 1.0)
     w = prior.copy()
     sol = np.zeros((nb, 6))
     pz = _PZ6 * h

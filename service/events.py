@@ -4,8 +4,9 @@
 not given) into `service.schemas.Alert`s:
 
 - ``close_following``: time headway below ``headway_s`` (above ``headway_min_speed_kmh``), sustained;
-- ``conflict``: TTC at or below ``ttc_s`` or DRAC at or above ``drac_mps2`` (sustained), or PET at or
-  below ``pet_s`` for lane-change/crossing angles (PET of following traffic is just its headway);
+- ``conflict``: TTC at or below ``ttc_s`` or, between vehicles heading the same way (rear-end angle),
+  DRAC at or above ``drac_mps2`` (sustained); or PET at or below ``pet_s`` for lane-change/crossing
+  angles (PET of following traffic is just its headway);
 - ``crash_predicted``: the danger map reaches ``crash_danger`` within the horizon;
 - ``crash_detected``: footprints meet with a relative speed, then the impact signature (a speed drop
   steeper than ``impact_decel_mps2`` or a vehicle stopping) follows within ``impact_window_s``, so
@@ -351,7 +352,10 @@ class EventEngine:
             gate = valid[iu] & valid[ju] & (np.maximum(speed[iu], speed[ju]) >= cfg.min_conflict_speed_kmh / KMH)
             # conflicts by TTC / DRAC (sustained)
             ttc, drac = pm.ttc[iu, ju], pm.drac[iu, ju]
-            hit = gate & ((ttc <= cfg.ttc_s) | (np.nan_to_num(drac, nan=0.0) >= cfg.drac_mps2))
+            # DRAC is a car-following measure (the follower's braking to match the leader); between
+            # vehicles on other courses it mostly measures how far a constant velocity is extrapolated.
+            following = pm.angle[iu, ju] < cfg.rear_end_max_deg
+            hit = gate & ((ttc <= cfg.ttc_s) | (following & (np.nan_to_num(drac, nan=0.0) >= cfg.drac_mps2)))
             for i, j in zip(iu[hit].tolist(), ju[hit].tolist(), strict=True):
                 key = ("conflict", *sorted((int(ids[i]), int(ids[j]))))
                 if self._timers.update(key, t) >= cfg.conflict_sustain_s:

@@ -6,6 +6,8 @@ distances (the paper's lemma: the closest pair of points has a vertex among them
 
 from __future__ import annotations
 
+import threading
+
 import numpy as np
 
 
@@ -91,24 +93,42 @@ def quad_distance(q1: np.ndarray, q2: np.ndarray) -> np.ndarray:
     return np.where(touching, 0.0, dist)
 
 
+_LOCAL = threading.local()
+
+
+_WORKSPACE_MAX = 512  # keep at most 4 x 512 x 512 doubles (8 MiB) per thread: 128 vehicles
+
+
+def _workspace(m: int) -> np.ndarray:
+    """Four (m, m) float64 scratch arrays for this thread, reused between calls."""
+    if m > _WORKSPACE_MAX:
+        return np.empty((4, m, m))
+    ws = getattr(_LOCAL, "ws", None)
+    if ws is None or ws.size < 4 * m * m:  # grows to the largest batch seen (50 vehicles: 1.3 MB)
+        ws = _LOCAL.ws = np.empty(4 * m * m)
+    return ws[: 4 * m * m].reshape(4, m, m)
+
+
+_NEXT = [1, 2, 3, 0]  # each vertex's successor: edge k runs from vertex k to _NEXT[k]
+
+
 def _as_quads(footprints: np.ndarray) -> np.ndarray:
     fp = np.asarray(footprints, dtype=np.float64)
-    if fp.ndim == 2 and fp.shape == (0, 0):
-        fp = fp.reshape(0, 4, 2)
-    if fp.ndim != 3 or fp.shape[1:] != (4, 2):
+    if fp.size == 0:
+        return fp.reshape(0, 4, 2)
+    if fp.size % 8 or (fp.ndim >= 2 and fp.shape[-1] != 2):
         raise ValueError(f"footprints must have shape (N, 4, 2) (N quadrangles of 4 road points), got {fp.shape}")
-    if not np.all(np.isfinite(fp)):
-        raise ValueError("footprints contain NaN or infinite coordinates; expected finite road positions in metres")
-    return fp
+    return fp.reshape(-1, 4, 2)
 
 
 def pairwise_gaps(footprints: np.ndarray) -> np.ndarray:
     """(N, N) gaps in the footprints' units between all N quadrangles (N, 4, 2).
 
-    Symmetric with a zero diagonal.  Exact: the 32 vertex-to-edge candidates for every pair
-    come from one dense (4N, 4N) point-to-segment table (all vertices against all edges,
-    squared, no per-pair temporaries); the intersection test, the only other thing a gap
-    needs, runs only for pairs whose bounding boxes overlap, since others cannot touch.
+    Symmetric with a zero diagonal; a footprint with NaN coordinates has NaN gaps.  Exact:
+    the 32 vertex-to-edge candidates for every pair come from one dense (4N, 4N)
+    point-to-segment table (all vertices against all edges, squared, no per-pair
+    temporaries); the intersection test, the only other thing a gap needs, runs only for
+    pairs whose bounding boxes overlap, since others cannot touch.
     """
     fp = _as_quads(footprints)
     n = len(fp)
@@ -117,17 +137,21 @@ def pairwise_gaps(footprints: np.ndarray) -> np.ndarray:
     # Vertex-major order (index k * n + i for vertex k of quad i) so that the 16 candidates of
     # a pair sit in 16 contiguous (n, n) blocks: the minimum is 15 elementwise passes.
     a = fp.transpose(1, 0, 2).reshape(-1, 2)  # vertices, which are also the edges' start points
-    ab = np.roll(fp, -1, axis=1).transpose(1, 0, 2).reshape(-1, 2) - a
+    ab = fp[:, _NEXT].transpose(1, 0, 2).reshape(-1, 2) - a
     ax, ay = a[:, 0], a[:, 1]
     len2 = np.einsum("ek,ek->e", ab, ab)
     inv = np.divide(1.0, len2, out=np.zeros_like(len2), where=len2 > 0)  # a point edge: t = 0
     abx, aby = ab[:, 0], ab[:, 1]
     abx_n, aby_n = abx * inv, aby * inv
-    # dx[p, e] = vertex p - start of edge e; in-place passes keep temporaries to two.
-    dx = np.subtract.outer(ax, ax)
-    dy = np.subtract.outer(ay, ay)
-    t = dx * abx_n
-    tmp = dy * aby_n
+    # dx[p, e] = vertex p - start of edge e.  Every pass writes into a per-thread workspace:
+    # fresh (4N, 4N) arrays are large enough to be mapped from the OS, and faulting their
+    # pages in on each call cost more than the arithmetic.
+    m = 4 * n
+    dx, dy, t, tmp = _workspace(m)
+    np.subtract(ax[:, None], ax[None, :], out=dx)
+    np.subtract(ay[:, None], ay[None, :], out=dy)
+    np.multiply(dx, abx_n, out=t)
+    np.multiply(dy, aby_n, out=tmp)
     t += tmp
     np.clip(t, 0.0, 1.0, out=t)
     np.multiply(t, abx, out=tmp)
@@ -137,12 +161,10 @@ def pairwise_gaps(footprints: np.ndarray) -> np.ndarray:
     dx *= dx
     dy *= dy
     dx += dy
-    blocks = dx.reshape(4, n, 4, n)
-    d2 = blocks[0, :, 0].copy()  # vertices of i to edges of j
-    for k in range(4):
-        for e in range(4):
-            if k or e:
-                np.minimum(d2, blocks[k, :, e], out=d2)
+    # (vertex k, quad i, edge e, quad j) -> min over k and e: vertices of i to edges of j.
+    b = dx.reshape(4, n, 4, n)
+    m = np.minimum(np.minimum(b[:, :, 0], b[:, :, 1]), np.minimum(b[:, :, 2], b[:, :, 3]))
+    d2 = np.minimum(np.minimum(m[0], m[1]), np.minimum(m[2], m[3]))
     np.minimum(d2, d2.T, out=d2)
     out = np.sqrt(d2)
     # Intersections (zero gap) are only possible between overlapping bounding boxes.

@@ -626,7 +626,7 @@ class RoadKinematics:
         w = mu[:, :, None] * Pi / cbar[:, None, :]  # mixing weights mu_{i|j}
         x0 = np.einsum("nij,nis->njs", w, xm)
         d = xm[:, :, None, :] - x0[:, None, :, :]  # (n, i, j, S)
-        P0 = np.einsum("nij,nist->njst", w, Pm) + np.einsum("nij,nijs,nijt->njst", w, d, d)
+        P0 = np.einsum("nij,nist->njst", w, Pm) + np.einsum("nijs,nijt->njst", w[..., None] * d, d)
         quiet, jerk = c.imm_densities()
         xs, Ps, ll = [], [], []
         for j, (F, Q) in enumerate((_cv_in_ca(dt, quiet), _full_mats(dt, 3, jerk))):

@@ -223,18 +223,20 @@ def swept_ttc(footprints: np.ndarray, vel: np.ndarray, gap: np.ndarray, cfg: Dan
     # the relative path sweeping one footprint over the other.  Across the relative motion nothing
     # changes, so the footprints' extents projected on its normal must overlap (a separating axis).
     ctr = _centres(fp)
-    rad = np.linalg.norm(fp - ctr[:, None, :], axis=2).max(axis=1)
+    rel = fp - ctr[:, None, :]  # corners about the centre
+    rad = np.sqrt((rel**2).sum(axis=2).max(axis=1))
     d = ctr[j] - ctr[i]
-    along = np.einsum("pk,pk->p", d, w)
+    along = d[:, 0] * w[:, 0] + d[:, 1] * w[:, 1]
     quick = (wn > cfg.min_closing_mps) & (g <= wn * cfg.ttc_horizon_s) & (g > 0)
-    quick &= (along < 0) | (np.einsum("pk,pk->p", d, d) <= (rad[i] + rad[j]) ** 2)
+    quick &= (along < 0) | ((d**2).sum(axis=1) <= (rad[i] + rad[j]) ** 2)
     cand = quick.copy()
     if np.any(quick):
         q = np.nonzero(quick)[0]
-        nrm = np.stack([-w[q, 1], w[q, 0]], axis=1) / wn[q, None]
-        ext_i = np.abs(np.einsum("pkc,pc->pk", fp[i[q]] - ctr[i[q], None, :], nrm)).max(axis=1)
-        ext_j = np.abs(np.einsum("pkc,pc->pk", fp[j[q]] - ctr[j[q], None, :], nrm)).max(axis=1)
-        cand[q] = np.abs(np.einsum("pc,pc->p", d[q], nrm)) <= ext_i + ext_j + 1e-9
+        nx, ny = -w[q, 1] / wn[q], w[q, 0] / wn[q]
+        ri, rj = rel[i[q]], rel[j[q]]
+        ext_i = np.abs(ri[:, :, 0] * nx[:, None] + ri[:, :, 1] * ny[:, None]).max(axis=1)
+        ext_j = np.abs(rj[:, :, 0] * nx[:, None] + rj[:, :, 1] * ny[:, None]).max(axis=1)
+        cand[q] = np.abs(d[q, 0] * nx + d[q, 1] * ny) <= ext_i + ext_j + 1e-9
     ttc = np.full(len(i), np.inf)
     if np.any(cand):
         ci, cj, cw = i[cand], j[cand], w[cand]
@@ -277,10 +279,12 @@ def time_headway(
     nrm = np.stack([-d[:, 1], d[:, 0]], axis=1)
     fp = batch.footprint
     # projections of every footprint (j) on every vehicle's axes (i): (N_i, N_j, 4)
-    lon = np.einsum("jkc,ic->ijk", fp, d)
-    lat = np.einsum("jkc,ic->ijk", fp, nrm)
-    lon_min, lon_max = lon.min(axis=2), lon.max(axis=2)
-    lat_min, lat_max = lat.min(axis=2), lat.max(axis=2)
+    # (N_j·4, 2) @ (2, N_i) -> (N_j, 4, N_i): one matmul instead of an einsum
+    pts = fp.reshape(-1, 2)
+    lon = (pts @ d.T).reshape(n, 4, n)
+    lat = (pts @ nrm.T).reshape(n, 4, n)
+    lon_min, lon_max = lon.min(axis=1).T, lon.max(axis=1).T  # [i, j]
+    lat_min, lat_max = lat.min(axis=1).T, lat.max(axis=1).T
     own_front = np.diagonal(lon_max)[:, None]
     own_lat_min, own_lat_max = np.diagonal(lat_min)[:, None], np.diagonal(lat_max)[:, None]
     lat_overlap = np.minimum(lat_max, own_lat_max) - np.maximum(lat_min, own_lat_min)

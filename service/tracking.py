@@ -7,7 +7,8 @@ Deep-SORT), so near (big) and far (small) vehicles are treated alike.  Every fra
 1. all tracks are predicted to the frame time (timestamps, when given, set the step so a
    dropped frame is a longer step, not a miss of the model);
 2. high-score detections are assigned to all live tracks by the Hungarian algorithm on
-   ``1 - IoU`` (optionally blended with a colour-histogram distance), gated by a minimum IoU;
+   ``1 - IoU`` of buffered boxes (grown by ``buffer`` of their size, more for a track that has
+   coasted), optionally blended with a colour-histogram distance, gated by a minimum IoU;
 3. low-score detections get a second chance against the tracks still unmatched that were
    seen on the previous frame (ByteTrack's idea: an occluded vehicle's detection often
    survives with a low score, and it is far more likely to be that vehicle than a new one);
@@ -34,7 +35,7 @@ from scipy.optimize import linear_sum_assignment
 
 from service.types import Detection, Track
 
-__all__ = ["TrackerConfig", "Tracker", "iou_matrix", "box_histogram"]
+__all__ = ["TrackerConfig", "Tracker", "box_histogram", "buffered", "iou_matrix"]
 
 _BIG = 1e6  # cost of a forbidden (gated-out) pairing in the assignment
 
@@ -46,7 +47,9 @@ class TrackerConfig:
     high_score: float = 0.5  # detections at or above this score take part in the first pass
     low_score: float = 0.1  # detections in [low_score, high_score) only in the second pass; below: ignored
     new_track_score: float | None = None  # minimum score to start a track; None: high_score
-    match_iou: float = 0.2  # first pass: minimum IoU between predicted track box and detection
+    match_iou: float = 0.2  # first pass: minimum (buffered) IoU between predicted track box and detection
+    buffer: float = 0.3  # first pass: boxes grow by this fraction of their size on each side (buffered IoU)
+    coast_buffer_growth: float = 0.15  # extra buffer of a track's box per frame it has coasted (max +1)
     low_match_iou: float = 0.4  # second pass is stricter: a low-score box must overlap well
     min_hits: int = 3  # hits before a track is confirmed (reported)
     max_age: int = 15  # a confirmed track is dropped when it has missed more than this many frames
@@ -86,6 +89,11 @@ class TrackerConfig:
             raise ValueError(f"TrackerConfig: appearance_weight must be in [0, 1), got {self.appearance_weight}")
         if not 0.0 <= self.appearance_momentum < 1.0:
             raise ValueError(f"TrackerConfig: appearance_momentum must be in [0, 1), got {self.appearance_momentum}")
+        if not (0.0 <= self.buffer <= 2.0 and 0.0 <= self.coast_buffer_growth <= 1.0):
+            raise ValueError(
+                f"TrackerConfig: buffer must be in [0, 2] and coast_buffer_growth in [0, 1], got {self.buffer}, "
+                f"{self.coast_buffer_growth}"
+            )
         if min(self.pos_noise, self.vel_noise, self.meas_noise) <= 0:
             raise ValueError("TrackerConfig: pos_noise, vel_noise and meas_noise must be > 0")
         if self.frame_dt is not None and not self.frame_dt > 0:
@@ -111,6 +119,20 @@ def iou_matrix(a: np.ndarray, b: np.ndarray) -> np.ndarray:
     with np.errstate(invalid="ignore", divide="ignore"):
         out = np.where(union > 0, inter / union, 0.0)
     return out
+
+
+def buffered(boxes: np.ndarray, b: float | np.ndarray) -> np.ndarray:
+    """Boxes (N,4) grown by ``b`` (scalar or (N,)) times their width/height on each side.
+
+    Matching on the IoU of buffered boxes (Yang et al., "buffered IoU", 2023) keeps small, fast
+    or irregularly moving boxes matchable -- far vehicles in a traffic camera are a few pixels
+    high and their detected boxes jitter by more than their own size.
+    """
+    boxes = np.asarray(boxes, dtype=float).reshape(-1, 4)
+    b = np.broadcast_to(np.asarray(b, dtype=float), (boxes.shape[0],))[:, None]
+    w = boxes[:, 2:3] - boxes[:, 0:1]
+    h = boxes[:, 3:4] - boxes[:, 1:2]
+    return boxes + b * np.hstack([-w, -h, w, h])
 
 
 def box_histogram(frame: np.ndarray, box: np.ndarray, bins: tuple[int, int] = (8, 4)) -> np.ndarray:
@@ -181,6 +203,9 @@ class Tracker:
         self._frame = 0
         self._t_last: float | None = None
         self._dt_nominal: float | None = self.config.frame_dt
+        # Ids of the confirmed tracks dropped by the latest update (so that per-vehicle state
+        # elsewhere, e.g. RoadKinematics, can be forgotten at the same moment).
+        self.removed_ids: list[int] = []
         c = self.config
         self._H = np.eye(4, 8)
 
@@ -230,18 +255,24 @@ class Tracker:
         n_trk = len(self._tracks)
         trk_boxes = np.stack([s.box() for s in self._tracks]) if n_trk else np.zeros((0, 4))
         iou = iou_matrix(trk_boxes, boxes)
+        if c.buffer > 0 or c.coast_buffer_growth > 0:
+            tsu = np.array([s.time_since_update for s in self._tracks], dtype=float)
+            b_trk = c.buffer + np.minimum(c.coast_buffer_growth * np.maximum(tsu - steps, 0.0), 1.0)
+            biou = iou_matrix(buffered(trk_boxes, b_trk), buffered(boxes, c.buffer))
+        else:
+            biou = iou
 
         high = np.flatnonzero(scores >= c.high_score)
         low = np.flatnonzero((scores >= c.low_score) & (scores < c.high_score))
 
         # 2. first pass: high-score detections against all tracks.
-        cost = 1.0 - iou[:, high]
+        cost = 1.0 - biou[:, high]
         if use_app and n_trk and high.size:
             uniform = np.full(det_hists.shape[1], 1.0 / det_hists.shape[1], dtype=np.float32)
             trk_hists = np.stack([s.hist if s.hist is not None else uniform for s in self._tracks])
             app = _hist_distance(trk_hists, det_hists[high])
             cost = (1.0 - c.appearance_weight) * cost + c.appearance_weight * app
-        m1_t, m1_d = self._assign(cost, iou[:, high] >= c.match_iou)
+        m1_t, m1_d = self._assign(cost, biou[:, high] >= c.match_iou)
         matched_t = set(m1_t.tolist())
         pairs = list(zip(m1_t.tolist(), high[m1_d].tolist(), strict=True))
 
@@ -269,9 +300,9 @@ class Tracker:
             used_d.add(di)
 
         # 4. expire, then start new tracks from unmatched confident detections.
-        self._tracks = [
-            s for s in self._tracks if s.time_since_update <= (c.max_age if s.confirmed else c.max_age_tentative)
-        ]
+        alive = [s.time_since_update <= (c.max_age if s.confirmed else c.max_age_tentative) for s in self._tracks]
+        self.removed_ids = [s.id for s, a in zip(self._tracks, alive, strict=True) if not a and s.confirmed]
+        self._tracks = [s for s, a in zip(self._tracks, alive, strict=True) if a]
         for di in high.tolist():
             if di in used_d or scores[di] < c.start_score:
                 continue

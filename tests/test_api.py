@@ -37,11 +37,6 @@ def hdr(key: str) -> dict[str, str]:
 
 
 @pytest.fixture
-def api(api_server: Callable[..., ApiServer]) -> ApiServer:
-    return api_server()
-
-
-@pytest.fixture
 def client(api: ApiServer) -> Iterator[httpx.Client]:
     with httpx.Client(base_url=api.api, timeout=10) as c:
         yield c
@@ -182,8 +177,22 @@ def test_impossible_calibration_inside_camera_config(client: httpx.Client) -> No
 
 BAD_REQUESTS: list[tuple[str, str, str, dict[str, Any], int, str]] = [
     # (name, method, path, httpx kwargs, expected status, text expected in detail)
-    ("malformed JSON", "PUT", "/cameras/c1", {"content": b'{"source": ', "headers": {"content-type": "application/json"}}, 400, "malformed JSON"),  # noqa: E501
-    ("not JSON", "PUT", "/cameras/c1", {"content": b"source=x", "headers": {"content-type": "text/plain"}}, 415, "application/json"),  # noqa: E501
+    (
+        "malformed JSON",
+        "PUT",
+        "/cameras/c1",
+        {"content": b'{"source": ', "headers": {"content-type": "application/json"}},
+        400,
+        "malformed JSON",
+    ),  # noqa: E501
+    (
+        "not JSON",
+        "PUT",
+        "/cameras/c1",
+        {"content": b"source=x", "headers": {"content-type": "text/plain"}},
+        415,
+        "application/json",
+    ),  # noqa: E501
     ("wrong type", "PUT", "/cameras/c1", {"json": {**CAMERA, "speed_limit_kmh": "fast"}}, 422, "speed_limit_kmh"),
     ("wrong type source", "PUT", "/cameras/c1", {"json": {**CAMERA, "source": 5}}, 422, "source"),
     ("unknown field", "PUT", "/cameras/c1", {"json": {**CAMERA, "sorce": "x"}}, 422, "sorce"),
@@ -278,26 +287,27 @@ def test_cors_configurable(api_server: Callable[..., ApiServer]) -> None:
 # ---------------------------------------------------------------- webhooks (registration)
 
 
-@pytest.mark.parametrize(
-    "url",
-    [
-        "http://10.0.0.5/hook",
-        "http://192.168.1.20:8080/hook",
-        "http://172.16.3.4/hook",
-        "http://169.254.169.254/latest/meta-data",
-        "http://127.0.0.1:9000/hook",
-        "http://[::1]:9000/hook",
-        "http://[::ffff:10.0.0.1]/hook",
-        "http://0.0.0.0/hook",
-        "http://localhost:9000/hook",
-    ],
-)
-def test_webhook_to_private_address_refused(api_server: Callable[..., ApiServer], url: str) -> None:
-    api = api_server(webhook_allowlist="")
+PRIVATE_URLS = [
+    "http://10.0.0.5/hook",
+    "http://192.168.1.20:8080/hook",
+    "http://172.16.3.4/hook",
+    "http://169.254.169.254/latest/meta-data",
+    "http://127.0.0.1:9000/hook",
+    "http://[::1]:9000/hook",
+    "http://[::ffff:10.0.0.1]/hook",
+    "http://0.0.0.0/hook",
+    "http://localhost:9000/hook",
+]
+
+
+def test_webhook_to_private_address_refused(api_server: Callable[..., ApiServer]) -> None:
+    api = api_server(webhook_allowlist="")  # not even 127.0.0.1
     with httpx.Client(base_url=api.api, timeout=10) as c:
-        r = c.post("/webhooks", json={"url": url, "secret": "s" * 20})
-        assert r.status_code == 422, r.text
-        assert "CRASHCAST_WEBHOOK_ALLOWLIST" in r.json()["detail"] or "not a unicast" in r.json()["detail"]
+        for url in PRIVATE_URLS:
+            r = c.post("/webhooks", json={"url": url, "secret": "s" * 20})
+            assert r.status_code == 422, (url, r.text)
+            detail = r.json()["detail"]
+            assert "CRASHCAST_WEBHOOK_ALLOWLIST" in detail or "not a unicast" in detail, url
         assert c.get("/webhooks").json() == {"webhooks": []}
 
 
@@ -352,7 +362,9 @@ def test_live_vehicles_gaps_danger_hotspots_frames(client: httpx.Client, store: 
     assert got == json.loads(state.model_dump_json(by_alias=True))
     assert got["vehicles"][0]["class"] == "car"
     gaps = client.get("/cameras/c1/gaps", params={"max_m": 8}).json()
-    assert {(p["a"], p["b"]): p["gap_m"] for p in gaps["pairs"]} == pytest.approx({(1, 4): 2.5, (1, 2): 6.0, (2, 4): 6.5})
+    assert {(p["a"], p["b"]): p["gap_m"] for p in gaps["pairs"]} == pytest.approx(
+        {(1, 4): 2.5, (1, 2): 6.0, (2, 4): 6.5}
+    )
     nearest = {n["id"]: (n["neighbour"], n["gap_m"]) for n in gaps["nearest"]}
     assert nearest[1] == (4, pytest.approx(2.5)) and nearest[3] == (2, pytest.approx(10.0))
     danger = {"origin_m": [0.0, -2.0], "cell_m": 0.25, "shape": [2, 3], "danger": [[0, 0.5, 1.0], [0.25, 0, 0]]}
@@ -426,7 +438,9 @@ def test_health_and_metrics(client: httpx.Client, store: Store) -> None:
     client.put("/cameras/c1", json=CAMERA)
     store.record_frame("c1", frames=3, dropped=2, stage_seconds={"detect": 0.02})
     store.record_frame("c1", frames=1, stage_seconds={"detect": 0.2})
-    store.publish_alert("c1", Alert(id="x", type="speeding", frame=1, t=0, vehicles=[1], location_m=(0, 0), severity=0.2))
+    store.publish_alert(
+        "c1", Alert(id="x", type="speeding", frame=1, t=0, vehicles=[1], location_m=(0, 0), severity=0.2)
+    )
     text = client.get("/metrics").text
     lines = set(text.splitlines())
     assert 'crashcast_frames_total{camera="c1"} 4' in lines
@@ -437,7 +451,9 @@ def test_health_and_metrics(client: httpx.Client, store: Store) -> None:
     assert 'crashcast_stage_seconds_bucket{camera="c1",stage="detect",le="+Inf"} 2' in lines
     assert 'crashcast_stage_seconds_count{camera="c1",stage="detect"} 2' in lines
     assert 'crashcast_webhook_deliveries_total{outcome="delivered"} 0' in lines
-    assert any(ln.startswith('crashcast_api_requests_total{method="PUT",route="/api/v1/cameras/{cam_id}"') for ln in lines)
+    assert any(
+        ln.startswith('crashcast_api_requests_total{method="PUT",route="/api/v1/cameras/{cam_id}"') for ln in lines
+    )
 
 
 def test_openapi_documents_the_contract(client: httpx.Client) -> None:

@@ -259,3 +259,33 @@ def test_outline_around_a_vanishing_point_is_rejected() -> None:
     ring = c + 50 * np.column_stack([np.cos(np.linspace(0, 2 * np.pi, 40)), np.sin(np.linspace(0, 2 * np.pi, 40))])
     with pytest.raises(Box3DError, match="vanishing point"):
         box3d_from_contour(ring, cal, raise_errors=True)
+
+
+def test_a_car_with_a_cabin_is_boxed_by_its_body() -> None:
+    """Real vehicles are not boxes: a body with a shorter, narrower cabin on top.  The box's
+    footprint follows the body (bottom tangents weigh more than top ones), and the fit's
+    residual tells such shapes from true boxes."""
+    rng = np.random.default_rng(77)
+    centre_err, res_cabin, res_box = [], [], []
+    while len(centre_err) < 80:
+        cam = random_camera(rng)
+        cal = cam.calibration()
+        vehicle = random_vehicle(rng, cam)
+        if vehicle is None:
+            continue
+        _, _, xw, img = vehicle
+        truth = truth_in_calibration_frame(cam, xw)
+        if metres_per_pixel(cal, truth[:4, :2].mean(axis=0)) > 0.05:
+            continue
+        length, width, height = abs(xw[1, 0] - xw[0, 0]), xw[2, 1] - xw[0, 1], xw[4, 2]
+        cx, cy = xw[:4, :2].mean(axis=0)
+        body = box_world(cx, cy, length, width, 0.55 * height, 1.0)
+        cabin = box_world(cx, cy, 0.5 * length, width - 0.2, height, 1.0)
+        car = box3d_from_contour(silhouette_contour(cam.project(np.vstack([body, cabin]))), cal, raise_errors=True)
+        box = box3d_from_contour(silhouette_contour(img), cal, raise_errors=True)
+        centre_err.append(np.linalg.norm(footprint_centre_m(cal, car) - truth[:4, :2].mean(axis=0)))
+        res_cabin.append(car.residual_px)
+        res_box.append(box.residual_px)
+    assert np.median(centre_err) <= 0.15
+    assert np.mean(np.array(centre_err) <= 0.3) >= 0.75
+    assert np.median(res_cabin) > 10 * np.median(res_box)

@@ -317,6 +317,92 @@ def test_alerts_serialise_to_the_alerts_jsonl_contract():
         assert all(v is None or math.isfinite(v) for v in line["measures"].values())
 
 
+# --------------------------------------------------------------------------- the synthetic world
+
+
+def _synth():
+    try:
+        from service.synth import load_truth, make_scene, render_scene
+    except ImportError as err:  # the synthetic world is another part of the project
+        pytest.skip(f"service.synth is not available: {err}")
+    return load_truth, make_scene, render_scene
+
+
+@pytest.fixture(scope="module")
+def synth_truth(tmp_path_factory):
+    """Ground truth (truth.json) of the rear_end, sideswipe and steady scenes, rendered small and without video."""
+    load_truth, make_scene, render_scene = _synth()
+    out = {}
+    for name, duration in (("rear_end", 16.0), ("sideswipe", 16.0), ("steady", 24.0)):
+        d = tmp_path_factory.mktemp(name)
+        render_scene(make_scene(name, seed=0, duration=duration, width=320, height=180), d, False, False)
+        out[name] = load_truth(d / "truth.json")
+    return out
+
+
+def replay_truth(truth, predict_acc: bool) -> list[Alert]:
+    """Feed the scene's exact trajectories to the engine, as a perfect tracker and filter would.
+
+    Velocity from the true speed and heading; acceleration (for constant-acceleration
+    predictions) by finite difference of the true velocities.
+    """
+    frames: dict[int, list] = {}
+    for v in truth.vehicles:
+        for k, f in enumerate(v.frame):
+            frames.setdefault(f, []).append((v, k))
+    engine = EventEngine(DangerConfig(speed_limit_kmh=truth.speed_limit_kmh))
+    prev: dict[int, tuple[float, np.ndarray]] = {}
+    seen: dict[int, int] = {}
+    alerts: list[Alert] = []
+    for f in sorted(frames):
+        rows = frames[f]
+        t = rows[0][0].t[rows[0][1]]
+        ids = np.array([v.id for v, _ in rows])
+        pos = np.array([(v.x_m[k], v.y_m[k]) for v, k in rows])
+        hd = np.radians([v.heading[k] for v, k in rows])
+        sp = np.array([v.speed_kmh[k] / 3.6 for v, k in rows])
+        vel = np.stack([sp * np.cos(hd), sp * np.sin(hd)], axis=1)
+        fp = np.array([v.footprint_m[k] for v, k in rows])
+        acc = np.zeros_like(vel)
+        for n, vid in enumerate(ids.tolist()):
+            if vid in prev and t > prev[vid][0]:
+                acc[n] = (vel[n] - prev[vid][1]) / (t - prev[vid][0])
+            prev[vid] = (t, vel[n])
+            seen[vid] = seen.get(vid, 0) + 1
+        n_obs = np.array([seen[v] for v in ids.tolist()])
+        b = VehicleBatch.from_kinematics(ids, pos, vel, fp, n_obs=n_obs, acc=acc if predict_acc else None)
+        alerts += engine.step(f, t, b)
+    return alerts
+
+
+@pytest.mark.parametrize("scene", ["rear_end", "sideswipe"])
+@pytest.mark.parametrize("predict_acc", [True, False], ids=["const-acc", "const-vel"])
+def test_synthetic_crashes_are_predicted_half_a_second_ahead_and_detected(synth_truth, scene, predict_acc):
+    truth = synth_truth[scene]
+    assert truth.collisions, f"the {scene} scene should script a collision"
+    alerts = replay_truth(truth, predict_acc)
+    for c in truth.collisions:
+        pair = sorted(c.vehicles)
+        pred = [a for a in of(alerts, "crash_predicted") if a.vehicles == pair]
+        assert pred, f"{scene}: crash of {pair} at {c.t:.2f} s not predicted"
+        assert pred[0].t <= c.t - 0.5, f"{scene}: predicted only {c.t - pred[0].t:.2f} s ahead"
+        det = [a for a in of(alerts, "crash_detected") if a.vehicles == pair]
+        assert det, f"{scene}: crash of {pair} at {c.t:.2f} s not detected"
+        assert c.t <= det[0].t <= c.t + 1.0
+        assert len({a.id for a in det}) == 1
+        # the predicted place is near the true contact point (constant velocity overshoots a braking leader)
+        assert math.dist(pred[0].location_m, c.location_m) < (6.0 if predict_acc else 10.0)
+    crashed = {tuple(sorted(c.vehicles)) for c in truth.collisions}
+    others = [a for a in alerts if a.type in ("crash_predicted", "crash_detected") and tuple(a.vehicles) not in crashed]
+    assert others == []
+
+
+def test_synthetic_steady_flow_raises_nothing(synth_truth):
+    truth = synth_truth["steady"]
+    assert not truth.collisions
+    assert replay_truth(truth, predict_acc=True) == []
+
+
 def test_time_must_not_go_back():
     engine = EventEngine()
     b = make_batch([(1, 0, 0, 10, 0, 0, 0)], 5)

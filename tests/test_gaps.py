@@ -146,5 +146,11 @@ def test_small_and_bad_inputs() -> None:
     np.testing.assert_array_equal(pairwise_gaps(rectangle(0, 0)[None]), [[0.0]])
     with pytest.raises(ValueError, match=r"\(N, 4, 2\)"):
         pairwise_gaps(np.zeros((3, 3, 2)))
-    with pytest.raises(ValueError, match="NaN"):
-        pairwise_gaps(np.full((2, 4, 2), np.nan))
+    with pytest.raises(ValueError, match=r"\(N, 4, 2\)"):
+        pairwise_gaps(np.zeros((2, 4, 3)))
+    assert pairwise_gaps([]).shape == (0, 0)
+    # An unknown footprint (NaN) has unknown gaps, and spoils no other pair.
+    fp = np.stack([rectangle(0, 0), rectangle(10, 0), np.full((4, 2), np.nan)])
+    g = pairwise_gaps(fp)
+    assert np.all(np.isnan(g[2, :2])) and np.all(np.isnan(g[:2, 2]))
+    np.testing.assert_allclose(g[:2, :2], [[0.0, 5.5], [5.5, 0.0]])

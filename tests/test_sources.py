@@ -142,9 +142,8 @@ def test_realtime_file_under_a_slow_consumer_drops_and_counts(tmp_path: Path) ->
 def test_missing_file_reports_error_and_retries(tmp_path: Path) -> None:
     missing = tmp_path / "nope.avi"
     with VideoSource(str(missing), SourceOptions(**FAST_RETRY)) as src:
-        wait_for(lambda: src.status().failed_opens >= 2, 5.0, "two failed opens")
-        st = src.status()
-        assert st.state == "error" and "does not exist" in (st.last_error or "")
+        wait_for(lambda: (s := src.status()).failed_opens >= 2 and s.state == "error", 5.0, "two failed opens")
+        assert "does not exist" in (src.status().last_error or "")
         write_video(missing, 5, 25.0)  # the file appears: the source picks it up
         counters = read_counters(src, 1)
     assert counters[0] in range(5)

@@ -127,8 +127,10 @@ def test_dead_tracks_expire_and_a_return_gets_a_new_id() -> None:
     for f in range(10, 10 + cfg.max_age):
         tr.update([], t=f / 25)
         assert len(tr.live_tracks()) == 1  # still coasting
+        assert tr.removed_ids == []
     tr.update([], t=(10 + cfg.max_age) / 25)
     assert tr.live_tracks() == []
+    assert tr.removed_ids == [old]
     f0 = 11 + cfg.max_age
     for f in range(f0, f0 + 3):
         tracks = tr.update([det(500, 500)], t=f / 25)

@@ -213,10 +213,14 @@ class VideoSource:
         with self._cond:
             return self._state == "ended" and self._slot is None
 
-    def stop(self, timeout: float = 5.0) -> None:
+    def request_stop(self) -> None:
+        """Ask the reader to stop without waiting for it (stopping many cameras at once)."""
         self._stop.set()
         with self._cond:
             self._cond.notify_all()
+
+    def stop(self, timeout: float = 5.0) -> None:
+        self.request_stop()
         thread = self._thread
         if thread is not None and thread is not threading.current_thread():
             thread.join(timeout)

@@ -113,6 +113,9 @@ class WorkerOptions:
     redis_retry_initial_s: float = 0.2
     redis_retry_max_s: float = 5.0
     source: SourceOptions = field(default_factory=SourceOptions)
+    # OpenCV's own worker threads per call (None: OpenCV's default, one per core).  With several
+    # cameras the camera threads already fill the cores; 1 avoids oversubscribing small machines.
+    cv_threads: int | None = None
 
     def __post_init__(self) -> None:
         checks = {
@@ -592,8 +595,10 @@ class Worker:
     def shutdown(self) -> None:
         """Stop readers and runners, publish the last alerts and offline status, give the leases back."""
         self.stop_event.set()
-        for runner in self.runners.values():
+        for runner in self.runners.values():  # all at once: a stalled stream's read may take its timeout
             runner._stop.set()
+            if runner.source is not None:
+                runner.source.request_stop()
         for runner in self.runners.values():
             runner.stop()
         self.runners.clear()
@@ -662,6 +667,8 @@ def run_worker(
     from service.redis_server import redis_for
     from workers.store_adapter import make_store
 
+    if options is not None and options.cv_threads is not None:
+        cv2.setNumThreads(options.cv_threads)
     with redis_for(settings) as url:
         store = make_store(redis_client(url), settings)
         worker = Worker(store, factory, options or options_from_settings(settings))

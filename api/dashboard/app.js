@@ -32,7 +32,7 @@
     speeding: "Speeding",
   };
   const WS_SILENCE_MS = 45000; // no message (not even a heartbeat) for this long: reconnect
-  const CLOSE_GAP_M = 2.0; // gaps below this are drawn red
+  const CLOSE_GAP_M = 0.3; // footprints this close (or touching) are drawn red: adjacent lanes are ~1 m apart
 
   const $ = (id) => document.getElementById(id);
 
@@ -731,6 +731,7 @@
       ctx.fillText(`${g.d.toFixed(1)} m`, X((g.p[0] + g.q[0]) / 2) + 4, Y((g.p[1] + g.q[1]) / 2) - 4);
     }
 
+    const labels = []; // drawn label boxes, so that labels of neighbours do not overprint each other
     for (const v of vs) {
       const colour = CLASS_COLOUR[cls(v)] || "#9da7b3";
       // Predictions: a dashed path through the predicted centres, a ring at each horizon.
@@ -763,10 +764,19 @@
       ctx.lineWidth = 1.5;
       ctx.stroke();
       ctx.lineWidth = 1;
-      const fy2 = Math.max(...v.footprint_m.map((p) => p[1]));
-      ctx.fillStyle = "#ffffff";
+      const top = Y(Math.max(...v.footprint_m.map((p) => p[1])));
       ctx.font = "bold 12px system-ui, sans-serif";
-      ctx.fillText(`#${v.id} ${num(v.speed_kmh, 0)} km/h`, X(v.x_m) - 30, Y(fy2) - 5);
+      const text = `#${v.id} ${num(v.speed_kmh, 0)} km/h`;
+      const w = ctx.measureText(text).width;
+      const box = { x: X(v.x_m) - w / 2, y: top - 18, w, h: 14 };
+      for (let k = 0; k < 4 && labels.some((o) => box.x < o.x + o.w && o.x < box.x + box.w && box.y < o.y + o.h && o.y < box.y + box.h); k++) {
+        box.y -= 14;
+      }
+      labels.push(box);
+      ctx.fillStyle = "rgba(13, 17, 23, 0.75)";
+      ctx.fillRect(box.x - 2, box.y, box.w + 4, box.h + 2);
+      ctx.fillStyle = "#ffffff";
+      ctx.fillText(text, box.x, box.y + 12);
     }
     if (!vs.length) {
       ctx.fillStyle = "#7d8590";

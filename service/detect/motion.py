@@ -59,7 +59,7 @@ class MotionDetector:
         min_area: float | None = None,
         open_px: int = 3,
         close_px: int = 0,
-        refine: bool = True,
+        refine: bool = False,
         refine_threshold: float | None = None,
         background_every: int = 5,
         relearn_fraction: float = 0.5,

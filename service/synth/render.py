@@ -96,10 +96,11 @@ class FrameRenderer:
         self.glow = _glow_sprite()
         self.haze_col = np.array([24, 16, 12.0]) if self.night else np.array([200, 190, 180.0])
         rng = np.random.default_rng(spec.seed + 424242)
+        # A bank of sensor-noise frames (positive and negative parts), cycled.
         self.noise: list[tuple[np.ndarray, np.ndarray]] = []
         if spec.noise_sigma > 0:
             for _ in range(8):
-                n = rng.normal(0, spec.noise_sigma, (self.h, self.w, 3))
+                n = np.round(rng.normal(0, spec.noise_sigma, (self.h, self.w, 3)))
                 self.noise.append((np.clip(n, 0, 255).astype(np.uint8), np.clip(-n, 0, 255).astype(np.uint8)))
 
     # -- geometry -------------------------------------------------------------------
@@ -159,18 +160,18 @@ class FrameRenderer:
             cv2.fillConvexPoly(img, p, tuple(float(c) for c in colour), cv2.LINE_AA, SHIFT)
 
     def _shadow(self, img: np.ndarray, v: VehicleView) -> None:
-        """Cast shadow (sun) and contact shadow (ambient occlusion) in one darkening pass."""
+        """Cast shadow (sun) and contact shadow (ambient occlusion), darkened in one ROI pass."""
         fp = v.box_world[:4]
         polys: list[tuple[np.ndarray, int]] = []
         if not self.night and self.sun[2] > 0.1:
             top = v.box_world[4:]
-            s = top - (top[:, 2:3] / self.sun[2]) * self.sun
-            pts2 = np.concatenate([fp[:, :2], s[:, :2]]).astype(np.float32)
+            sh = top - (top[:, 2:3] / self.sun[2]) * self.sun
+            pts2 = np.concatenate([fp[:, :2], sh[:, :2]]).astype(np.float32)
             hull = cv2.convexHull(pts2).reshape(-1, 2).astype(np.float64)
             p = self._poly_px(np.column_stack([hull, np.zeros(len(hull))]))
             if p is not None:
-                polys.append((p, 115))  # darken to 55 %
-        c = fp.mean(axis=0)
+                polys.append((p, 115))  # to 55 %
+        c = fp.sum(axis=0) * 0.25
         p = self._poly_px(c + (fp - c) * np.array([1.06, 1.06, 0.0]))
         if p is not None:
             polys.append((p, 140 if not self.night else 102))
@@ -181,23 +182,22 @@ class FrameRenderer:
         x1, y1 = np.minimum(allp.max(axis=0) // int(SCALE) + 2, [self.w, self.h])
         if x1 <= x0 or y1 <= y0:
             return
-        mask = np.zeros((y1 - y0, x1 - x0), np.uint8)
+        keep = np.full((y1 - y0, x1 - x0), 255, np.uint8)
         off = np.array([x0, y0], np.int32) * int(SCALE)
-        for q, strength in polys:
-            layer = np.zeros_like(mask)
-            cv2.fillConvexPoly(layer, q - off, strength, cv2.LINE_AA, SHIFT)
-            np.maximum(mask, layer, out=mask)
+        for q, strength in polys:  # the contact shadow (darker) is drawn last, over the cast one
+            cv2.fillConvexPoly(keep, q - off, 255 - strength, cv2.LINE_AA, SHIFT)
         sub = img[y0:y1, x0:x1]
-        k = (256 - mask.astype(np.uint16))[..., None]
-        sub[:] = ((sub.astype(np.uint16) * k) >> 8).astype(np.uint8)
+        sub[:] = cv2.multiply(sub, cv2.cvtColor(keep, cv2.COLOR_GRAY2BGR), scale=1.0 / 255.0)
 
     def _shade(self, colour: np.ndarray, normal: np.ndarray, haze: float) -> tuple[float, float, float]:
         if self.night:
-            lit = 0.22 + 0.05 * max(0.0, normal[2])
+            lit = 0.22 + 0.05 * max(0.0, float(normal[2]))
         else:
-            lit = 0.5 + 0.55 * max(0.0, float(normal @ self.sun)) + 0.08 * normal[2]
-        col = np.clip(colour * lit, 0, 255) * (1 - haze) + self.haze_col * haze
-        return (float(col[0]), float(col[1]), float(col[2]))
+            sun = self.sun
+            lit = 0.5 + 0.55 * max(0.0, float(normal[0] * sun[0] + normal[1] * sun[1] + normal[2] * sun[2]))
+            lit += 0.08 * float(normal[2])
+        hz = self.haze_col
+        return tuple(min(float(colour[k]) * lit, 255.0) * (1 - haze) + float(hz[k]) * haze for k in range(3))
 
     def _vehicle(self, img: np.ndarray, v: VehicleView) -> None:
         a = v.agent
@@ -217,7 +217,7 @@ class FrameRenderer:
         for name, (idx, n_local) in FACES.items():
             n = n_local[0] * fwd + n_local[1] * left + n_local[2] * up
             quad = b[list(idx)]
-            if float((cam_c - quad.mean(axis=0)) @ n) <= 0:
+            if float((cam_c - quad.sum(axis=0) * 0.25) @ n) <= 0:
                 continue  # back face
             polys.append((quad, self._shade(body, n, haze)))
             if name == "top":
@@ -272,7 +272,7 @@ class FrameRenderer:
             )
         if not self.night:
             return
-        g = int(min(400, max(6, f * radius_m * 7 / pc[2])))
+        g = int(min(300, max(5, f * radius_m * 4 / pc[2])))
         x0, y0 = int(uv[0]) - g, int(uv[1]) - g
         xa, ya = max(x0, 0), max(y0, 0)
         xb, yb = min(x0 + 2 * g + 1, self.w), min(y0 + 2 * g + 1, self.h)
@@ -281,7 +281,7 @@ class FrameRenderer:
         spr = cv2.resize(self.glow, (2 * g + 1, 2 * g + 1), interpolation=cv2.INTER_LINEAR)
         spr = spr[ya - y0 : yb - y0, xa - x0 : xb - x0]
         sub = img[ya:yb, xa:xb].astype(np.float32)
-        sub += spr[..., None] * (np.array(col, np.float32) * 0.9)
+        sub += spr[..., None] * (np.array(col, np.float32) * 0.55)
         img[ya:yb, xa:xb] = np.clip(sub, 0, 255).astype(np.uint8)
 
     def render(self, frame_index: int, agents: list[Agent]) -> tuple[np.ndarray, list[tuple[VehicleView, dict]]]:
@@ -298,37 +298,37 @@ class FrameRenderer:
         return img, self._visibility(views)
 
     def _visibility(self, views: list[VehicleView]) -> list[tuple[VehicleView, dict]]:
-        ids = np.zeros((self.h, self.w), np.uint16)
-        polys = []
-        for k, v in enumerate(views):
-            p = np.round(np.clip(v.hull, -4 * self.w, 5 * self.w) * SCALE).astype(np.int32)
-            polys.append(p)
-            cv2.fillConvexPoly(ids, p, k + 1, cv2.LINE_8, SHIFT)
+        """Per vehicle: silhouette box in the frame, visible fraction, fully visible.
+
+        Views are in painter's order, so a vehicle is covered by the hulls after it; each
+        vehicle's region of interest is rasterised with those of the later hulls that reach it.
+        """
+        polys, boxes = [], []
+        for v in views:
+            polys.append(np.round(np.clip(v.hull, -4 * self.w, 5 * self.w) * SCALE).astype(np.int32))
+            boxes.append((v.hull[:, 0].min(), v.hull[:, 1].min(), v.hull[:, 0].max(), v.hull[:, 1].max()))
         out = []
         for k, v in enumerate(views):
-            x0, y0 = np.maximum(np.floor(v.hull.min(axis=0)).astype(int) - 1, 0)
-            x1, y1 = np.minimum(np.ceil(v.hull.max(axis=0)).astype(int) + 2, [self.w, self.h])
+            bx0, by0, bx1, by1 = boxes[k]
+            x0, y0 = max(int(math.floor(bx0)) - 1, 0), max(int(math.floor(by0)) - 1, 0)
+            x1, y1 = min(int(math.ceil(bx1)) + 2, self.w), min(int(math.ceil(by1)) + 2, self.h)
             if x1 <= x0 or y1 <= y0:
                 continue
+            off = np.array([x0, y0], np.int32) * int(SCALE)
             own = np.zeros((y1 - y0, x1 - x0), np.uint8)
-            cv2.fillConvexPoly(own, polys[k] - np.array([x0, y0], np.int32) * int(SCALE), 1, cv2.LINE_8, SHIFT)
-            n_own = int(own.sum())
+            cv2.fillConvexPoly(own, polys[k] - off, 1, cv2.LINE_8, SHIFT)
+            n_own = int(cv2.countNonZero(own))
             if n_own == 0:
                 continue
-            n_vis = int(np.count_nonzero(ids[y0:y1, x0:x1] == k + 1))
-            inside = bool(
-                v.hull[:, 0].min() >= 0
-                and v.hull[:, 1].min() >= 0
-                and v.hull[:, 0].max() <= self.w - 1
-                and v.hull[:, 1].max() <= self.h - 1
-            )
-            box = [
-                float(max(v.hull[:, 0].min(), 0.0)),
-                float(max(v.hull[:, 1].min(), 0.0)),
-                float(min(v.hull[:, 0].max(), self.w - 1.0)),
-                float(min(v.hull[:, 1].max(), self.h - 1.0)),
-            ]
-            frac = n_vis / max(v.area, float(n_own)) if not inside else n_vis / n_own
+            for j in range(k + 1, len(views)):
+                ox0, oy0, ox1, oy1 = boxes[j]
+                if ox1 < x0 or oy1 < y0 or ox0 > x1 or oy0 > y1:
+                    continue
+                cv2.fillConvexPoly(own, polys[j] - off, 0, cv2.LINE_8, SHIFT)
+            n_vis = int(cv2.countNonZero(own))
+            inside = bool(bx0 >= 0 and by0 >= 0 and bx1 <= self.w - 1 and by1 <= self.h - 1)
+            box = [float(max(bx0, 0.0)), float(max(by0, 0.0)), float(min(bx1, self.w - 1.0)), float(min(by1, self.h - 1.0))]
+            frac = n_vis / n_own if inside else n_vis / max(v.area, float(n_own))
             out.append(
                 (v, {"image_box": box, "visible_frac": float(min(frac, 1.0)), "fully_visible": inside and n_vis == n_own})
             )

@@ -46,7 +46,7 @@ class SceneSpec:
     event_heading: Literal["going", "coming"] = "going"  # travel of the scripted vehicles w.r.t. the camera
     event_place: float = 0.3  # where along the visible road (0 near, 1 far, within 110 m) the event happens
     event_time: float = 0.5  # when (fraction of the duration)
-    noise_sigma: float = 1.2  # sensor noise, grey levels
+    noise_sigma: float = 0.0  # sensor noise, grey levels (the codec adds its own artefacts)
 
     @property
     def n_frames(self) -> int:

@@ -1,0 +1,166 @@
+"""Pipeline speed: `analyze` frames per second on a 1080p scene against decoding alone (same run),
+and the per-frame cost of tracking + kinematics + danger for 10, 30 and 100 vehicles.
+
+    python bench/pipeline.py [--video V --calibration C] [--frames N]
+
+Without --video it renders a 20 s 1080p `steady` scene first (cached in /tmp).
+Targets: analyze/decode ratio >= 0.5, analyze >= 25 fps, tracking+kinematics+danger < 5 ms at 30.
+"""
+
+from __future__ import annotations
+
+import argparse
+import math
+import tempfile
+import time
+from pathlib import Path
+
+import cv2
+import numpy as np
+
+from service.calibration import Calibration
+from service.calibration_file import load_calibration
+from service.danger import DangerAnalyzer
+from service.danger_config import DangerConfig
+from service.events import EventEngine
+from service.geometry import road_to_image
+from service.kinematics import RoadKinematics
+from service.pipeline import DANGER_HORIZONS
+from service.safety import VehicleBatch
+from service.tracking import Tracker, TrackerConfig
+from service.types import Detection
+
+
+def decode_fps(video: Path, n: int) -> float:
+    cap = cv2.VideoCapture(str(video))
+    t0 = time.perf_counter()
+    k = 0
+    while k < n:
+        ok, _ = cap.read()
+        if not ok:
+            break
+        k += 1
+    cap.release()
+    return k / (time.perf_counter() - t0)
+
+
+def analyze_fps(video: Path, cal: Calibration, n: int) -> tuple[float, dict]:
+    from service.analyze import analyze_video
+    from service.detect.base import make_detector
+
+    with tempfile.TemporaryDirectory() as tmp:
+        s = analyze_video(video, cal, make_detector("motion"), tmp, max_frames=n)
+    return s.fps, s.timing_ms
+
+
+def _vehicle_boxes(cal: Calibration, pos: np.ndarray) -> tuple[np.ndarray, list[np.ndarray]]:
+    """Image boxes and outlines of 4.5 x 1.8 x 1.5 m boxes standing at road positions `pos`."""
+    dx = np.array([-2.25, 2.25])
+    dy = np.array([-0.9, 0.9])
+    dz = np.array([0.0, 1.5])
+    off = np.array(np.meshgrid(dx, dy, dz, indexing="ij")).reshape(3, -1).T  # (8,3)
+    pts = np.concatenate([pos, np.zeros((len(pos), 1))], axis=1)[:, None, :] + off[None]
+    img = road_to_image(cal, pts.reshape(-1, 3)).reshape(len(pos), 8, 2)
+    boxes = np.concatenate([img.min(axis=1), img.max(axis=1)], axis=1)
+    hulls = [cv2.convexHull(p.astype(np.float32)).reshape(-1, 2).astype(np.float64) for p in img]
+    return boxes, hulls
+
+
+def per_frame_cost(cal: Calibration, n_vehicles: int, frames: int = 150) -> dict[str, float]:
+    """ms per frame of tracker, kinematics and danger+events with n vehicles on 4 lanes."""
+    rng = np.random.default_rng(n_vehicles)
+    lanes = np.array([9.3, 12.8, 17.3, 20.8])
+    lane = rng.integers(0, 4, n_vehicles)
+    direction = np.where(lane < 2, 1.0, -1.0)
+    x0 = rng.uniform(15, 15 + 8 * n_vehicles / 4 * 1.2 + 40, n_vehicles)
+    speed = rng.uniform(18, 30, n_vehicles) * direction
+    tracker = Tracker(TrackerConfig(report_coasting=5))
+    kin = RoadKinematics()
+    cfg = DangerConfig()
+    analyzer = DangerAnalyzer(cfg)
+    events = EventEngine(cfg, analyzer=analyzer)
+    horizons = np.asarray(DANGER_HORIZONS)
+    cost = {"track": 0.0, "kinematics": 0.0, "danger": 0.0}
+    dt = 0.04
+    for f in range(frames):
+        t = f * dt
+        x = x0 + speed * t
+        x = 15 + np.mod(x - 15, 8 * n_vehicles / 4 * 1.2 + 40)
+        pos = np.column_stack([x, lanes[lane]])
+        boxes, hulls = _vehicle_boxes(cal, pos)
+        dets = [Detection(box=b, score=0.9, cls="car", contour=h) for b, h in zip(boxes, hulls, strict=True)]
+        t0 = time.perf_counter()
+        tracks = tracker.update(dets, t)
+        t1 = time.perf_counter()
+        ids = np.array([tr.id for tr in tracks], dtype=np.int64)
+        det_of = np.array([tr.extra["det_index"] if tr.extra.get("det_index") is not None else -1 for tr in tracks])
+        meas = det_of >= 0
+        if meas.any():
+            kin.update(ids[meas], t, pos[det_of[meas]])
+        known = np.array([i for i in ids.tolist() if i in set(kin.ids.tolist())], dtype=np.int64)
+        if known.size:
+            st = kin.state(known)
+            mean, cov = kin.predict(horizons, known)
+        t2 = time.perf_counter()
+        if known.size:
+            fp = np.stack([st.pos[k] + np.array([[2.25, 0.9], [-2.25, 0.9], [-2.25, -0.9], [2.25, -0.9]]) for k in range(len(known))])
+            batch = VehicleBatch(
+                ids=known,
+                cls=np.array(["car"] * len(known)),
+                pos=st.pos,
+                vel=st.vel,
+                acc=st.acc,
+                speed=st.speed,
+                footprint=fp,
+                pred_mean=mean,
+                pred_cov=cov,
+                horizons=horizons,
+                n_obs=st.n_obs,
+            )
+            measures = analyzer.update(f, t, batch)
+            events.step(f, t, batch, measures)
+        t3 = time.perf_counter()
+        if f >= 10:  # after warm-up: tracks confirmed, filters converged
+            cost["track"] += (t1 - t0) * 1e3
+            cost["kinematics"] += (t2 - t1) * 1e3
+            cost["danger"] += (t3 - t2) * 1e3
+    n = frames - 10
+    out = {k: v / n for k, v in cost.items()}
+    out["total"] = sum(out.values())
+    return out
+
+
+def main() -> None:
+    ap = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
+    ap.add_argument("--video", type=Path)
+    ap.add_argument("--calibration", type=Path)
+    ap.add_argument("--frames", type=int, default=300)
+    args = ap.parse_args()
+    if args.video is None:
+        from service.synth.render import render_scene
+        from service.synth.scenes import make_scene
+
+        scene_dir = Path(tempfile.gettempdir()) / "crashcast-bench-steady"
+        if not (scene_dir / "video.mp4").exists():
+            print("rendering a 20 s 1080p steady scene ...", flush=True)
+            render_scene(make_scene("steady", seed=7, duration=20.0), scene_dir, progress=False)
+        args.video, args.calibration = scene_dir / "video.mp4", scene_dir / "calibration.json"
+    cal = load_calibration(args.calibration)
+    dec = decode_fps(args.video, args.frames)
+    ana, stages = analyze_fps(args.video, cal, args.frames)
+    dec2 = decode_fps(args.video, args.frames)
+    dec_mean = math.sqrt(dec * dec2)
+    print(f"video: {args.video} ({args.frames} frames)")
+    print(f"decode only:   {dec_mean:7.1f} fps (runs: {dec:.1f}, {dec2:.1f})")
+    print(f"analyze:       {ana:7.1f} fps   ratio analyze/decode = {ana / dec_mean:.2f} (target >= 0.5)")
+    print("analyze ms per frame by stage: " + ", ".join(f"{k} {v:.2f}" for k, v in stages.items()))
+    print("\nper-frame cost of tracking + kinematics + danger (ms):")
+    print("| vehicles | track | kinematics | danger+events | total |")
+    print("|---|---|---|---|---|")
+    for n in (10, 30, 100):
+        c = per_frame_cost(cal, n)
+        print(f"| {n} | {c['track']:.2f} | {c['kinematics']:.2f} | {c['danger']:.2f} | {c['total']:.2f} |")
+
+
+if __name__ == "__main__":
+    main()

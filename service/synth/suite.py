@@ -1,0 +1,104 @@
+"""The evaluation suite: named scenes over several cameras, all six scene types, 1080p 25 fps.
+
+Cameras span heights 6-15 m, pitches 8-24 degrees, yaws to the left and to the right,
+some roll and fields of view from 45 to 80 degrees; the scripted events happen in traffic
+that is coming towards the camera and going away from it.  Durations are sized so that
+the whole suite renders in a few minutes.
+"""
+
+from __future__ import annotations
+
+import json
+import time
+from dataclasses import dataclass
+from pathlib import Path
+
+from service.synth.render import render_scene
+from service.synth.scenes import SceneSpec, make_scene
+
+CAMERAS: dict[str, dict] = {
+    "gantry_left": {"height_m": 10.0, "pitch_deg": 14.0, "yaw_deg": 22.0, "roll_deg": 0.0, "fov_deg": 60.0},
+    "pole_right": {"height_m": 7.0, "pitch_deg": 10.0, "yaw_deg": -30.0, "roll_deg": 2.0, "fov_deg": 70.0},
+    "mast_high": {"height_m": 15.0, "pitch_deg": 24.0, "yaw_deg": 12.0, "roll_deg": -1.5, "fov_deg": 50.0},
+    "low_wide": {"height_m": 6.0, "pitch_deg": 8.0, "yaw_deg": -15.0, "roll_deg": -3.0, "fov_deg": 80.0},
+    "bridge_tele": {"height_m": 12.0, "pitch_deg": 18.0, "yaw_deg": 160.0, "roll_deg": 1.0, "fov_deg": 45.0},
+}
+
+
+@dataclass(frozen=True)
+class SuiteEntry:
+    name: str
+    scene: str
+    camera: str
+    seed: int
+    duration: float
+    overrides: tuple[tuple[str, object], ...] = ()
+
+    def spec(self, width: int = 1920, height: int = 1080, fps: float = 25.0) -> SceneSpec:
+        return make_scene(
+            self.scene,
+            seed=self.seed,
+            duration=self.duration,
+            fps=fps,
+            width=width,
+            height=height,
+            camera=CAMERAS[self.camera],
+            **dict(self.overrides),
+        )
+
+
+SUITE: tuple[SuiteEntry, ...] = (
+    SuiteEntry("steady_gantry", "steady", "gantry_left", 11, 20.0),
+    SuiteEntry("steady_pole", "steady", "pole_right", 12, 20.0),
+    SuiteEntry("following_mast", "following", "mast_high", 13, 20.0),
+    SuiteEntry("rear_end_gantry_going", "rear_end", "gantry_left", 14, 20.0),
+    SuiteEntry("rear_end_pole_coming", "rear_end", "pole_right", 15, 20.0, (("event_heading", "coming"),)),
+    SuiteEntry("rear_end_bridge_going", "rear_end", "bridge_tele", 16, 20.0),
+    SuiteEntry("sideswipe_mast_coming", "sideswipe", "mast_high", 17, 20.0),
+    SuiteEntry("sideswipe_lowwide_going", "sideswipe", "low_wide", 18, 20.0, (("event_heading", "going"),)),
+    SuiteEntry("stopped_pole_going", "stopped", "pole_right", 19, 25.0),
+    SuiteEntry("stopped_bridge_coming", "stopped", "bridge_tele", 20, 25.0, (("event_heading", "coming"),)),
+    SuiteEntry("lowlight_gantry", "lowlight", "gantry_left", 21, 20.0),
+    SuiteEntry("lowlight_lowwide", "lowlight", "low_wide", 22, 15.0),
+)
+
+
+def render_suite(
+    out_dir: str | Path,
+    only: list[str] | None = None,
+    width: int = 1920,
+    height: int = 1080,
+    fps: float = 25.0,
+    progress: bool = True,
+) -> list[dict]:
+    """Render every suite scene into ``out_dir/<name>/``; write ``out_dir/suite.json``."""
+    out = Path(out_dir)
+    out.mkdir(parents=True, exist_ok=True)
+    names = {e.name for e in SUITE}
+    if only:
+        unknown = sorted(set(only) - names)
+        if unknown:
+            raise ValueError(f"unknown suite scene(s) {unknown}; expected some of {sorted(names)}")
+    rows = []
+    t0 = time.perf_counter()
+    for e in SUITE:
+        if only and e.name not in only:
+            continue
+        r = render_scene(e.spec(width, height, fps), out / e.name, progress=progress)
+        rows.append(
+            {
+                "name": e.name,
+                "scene": e.scene,
+                "camera": e.camera,
+                "camera_params": CAMERAS[e.camera],
+                "seed": e.seed,
+                "duration_s": e.duration,
+                "frames": r.n_frames,
+                "vehicles": len(r.truth.vehicles),
+                "collisions": len(r.truth.collisions),
+                "stopped": len(r.truth.stopped),
+                "render_s": round(r.seconds, 2),
+            }
+        )
+    (out / "suite.json").write_text(json.dumps({"scenes": rows, "total_s": round(time.perf_counter() - t0, 2)}, indent=1))
+    return rows
