@@ -90,7 +90,7 @@ def calibration_preview(frame: np.ndarray | None, cal: Calibration) -> bytes:
         drawer = None
     try:
         out = drawer(frame, cal) if drawer is not None else draw_grid_fallback(frame, cal)
-    except CalibrationError:
+    except (CalibrationError, ValueError):  # e.g. no scale: the fallback still draws the horizon
         out = draw_grid_fallback(frame, cal)
     return png(out)
 

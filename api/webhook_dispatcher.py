@@ -139,6 +139,8 @@ class WebhookDispatcher:
         hooks = await self.webhooks()
         jobs = []
         for sid, fields in entries:
+            if "a" not in fields:
+                continue  # trimmed from the stream before we got to it: nothing left to deliver
             alert_type = fields.get("type", b"").decode()
             cam = fields.get("cam", b"").decode() or None
             body = fields["a"].decode()

@@ -19,7 +19,9 @@ form that holds for every configuration:
   Six equations, five unknowns: for a true box they agree exactly; for a real silhouette the
   weighted least-squares solution is the consistent compromise that the paper's choice
   between ``E_F`` and ``E_H`` approximates.  The weights make residuals angles seen from
-  the camera, so near and far tangents count alike.
+  the camera, so near and far tangents count alike, and favour tangents touching the
+  bottom face (`TOP_TANGENT_WEIGHT`): real vehicles narrow upwards, and the footprint is
+  what we measure.
 * The eight corners are the projection of that road-aligned 3-D box, so every one of the
   twelve edges passes through its vanishing point by construction, including vanishing
   points far away or at infinity (we never dehomogenise one: tangents are found from the

@@ -161,7 +161,8 @@ def since_to_id(since: str | float) -> str:
 
 
 def _entries(raw: Any) -> list[tuple[str, dict[str, bytes]]]:
-    return [(_s(i), {_s(k): v for k, v in f.items()}) for i, f in (raw or [])]
+    # A pending entry trimmed from its stream comes back with no fields (None).
+    return [(_s(i), {_s(k): v for k, v in (f or {}).items()}) for i, f in (raw or [])]
 
 
 class Keys:
@@ -914,7 +915,7 @@ class AsyncStore(_Ops):
         )
         if not raw:
             return []
-        return [(i, f) for i, f in _entries(raw[0][1]) if f]  # trimmed entries come back empty
+        return _entries(raw[0][1])  # an entry trimmed meanwhile has no fields: ack it and move on
 
     async def ack(self, group: str, ids: Sequence[str]) -> None:
         if ids:

@@ -35,7 +35,7 @@ from scipy.optimize import linear_sum_assignment
 
 from service.types import Detection, Track
 
-__all__ = ["TrackerConfig", "Tracker", "box_histogram", "buffered", "iou_matrix"]
+__all__ = ["TrackerConfig", "Tracker", "box_histogram", "buffered", "buffered_iou", "iou_matrix"]
 
 _BIG = 1e6  # cost of a forbidden (gated-out) pairing in the assignment
 
@@ -133,6 +133,29 @@ def buffered(boxes: np.ndarray, b: float | np.ndarray) -> np.ndarray:
     w = boxes[:, 2:3] - boxes[:, 0:1]
     h = boxes[:, 3:4] - boxes[:, 1:2]
     return boxes + b * np.hstack([-w, -h, w, h])
+
+
+def buffered_iou(a: np.ndarray, b: np.ndarray, buf: np.ndarray) -> np.ndarray:
+    """IoU (N,M) of boxes ``a`` (N,4) and ``b`` (M,4), both grown by the buffer ``buf[i]`` of row i.
+
+    Both boxes of a pair get the same buffer: growing only one would make a good match (a small
+    box inside a big buffered one) score a low IoU.
+    """
+    a = np.asarray(a, dtype=float).reshape(-1, 4)
+    b = np.asarray(b, dtype=float).reshape(-1, 4)
+    k = np.asarray(buf, dtype=float).reshape(-1, 1, 1)
+    ga = buffered(a, np.asarray(buf, dtype=float).reshape(-1))[:, None, :]  # (N,1,4)
+    wb = (b[:, 2] - b[:, 0])[None, :, None]
+    hb = (b[:, 3] - b[:, 1])[None, :, None]
+    gb = b[None, :, :] + k * np.concatenate([-wb, -hb, wb, hb], axis=2)  # (N,M,4)
+    ix = np.clip(np.minimum(ga[..., 2], gb[..., 2]) - np.maximum(ga[..., 0], gb[..., 0]), 0.0, None)
+    iy = np.clip(np.minimum(ga[..., 3], gb[..., 3]) - np.maximum(ga[..., 1], gb[..., 1]), 0.0, None)
+    inter = ix * iy
+    area_a = (ga[..., 2] - ga[..., 0]) * (ga[..., 3] - ga[..., 1])
+    area_b = (gb[..., 2] - gb[..., 0]) * (gb[..., 3] - gb[..., 1])
+    union = area_a + area_b - inter
+    with np.errstate(invalid="ignore", divide="ignore"):
+        return np.where(union > 0, inter / union, 0.0)
 
 
 def box_histogram(frame: np.ndarray, box: np.ndarray, bins: tuple[int, int] = (8, 4)) -> np.ndarray:
@@ -258,7 +281,7 @@ class Tracker:
         if c.buffer > 0 or c.coast_buffer_growth > 0:
             tsu = np.array([s.time_since_update for s in self._tracks], dtype=float)
             b_trk = c.buffer + np.minimum(c.coast_buffer_growth * np.maximum(tsu - steps, 0.0), 1.0)
-            biou = iou_matrix(buffered(trk_boxes, b_trk), buffered(boxes, c.buffer))
+            biou = buffered_iou(trk_boxes, boxes, b_trk)
         else:
             biou = iou
 

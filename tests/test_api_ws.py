@@ -9,7 +9,7 @@ from typing import Any
 import httpx
 import pytest
 from _svc import ApiServer
-from websockets.exceptions import InvalidStatus
+from websockets.exceptions import ConnectionClosed, InvalidStatus
 from websockets.sync.client import ClientConnection, connect
 
 from service.schemas import Alert, FrameState
@@ -155,28 +155,28 @@ def test_slow_client_is_closed_and_resumes_without_loss(api_server: Callable[...
     api = api_server(ws_queue_max=5)
     httpx.put(f"{api.api}/cameras/c1", json=CAMERA)
     url = f"{api.ws_url}/api/v1/ws/alerts"
-    ws = connect(url, max_size=None)
-    recv(ws)
-    sids = [store.publish_alert("c1", alert(i)) for i in range(200)]
     got: list[str] = []
-    closed = None
-    try:
-        while len(got) < 200:
-            m = recv(ws)
-            if m["type"] == "alert":
-                got.append(m["stream_id"])
-    except Exception as err:  # closed for falling behind (code 1013) -- or it kept up; both are fine
-        closed = err
-    finally:
-        ws.close()
-    if closed is not None:
-        assert "1013" in str(closed) or "last_id" in str(closed), closed
-        with connect(f"{url}?last_id={got[-1] if got else '0'}") as ws2:
-            recv(ws2)
-            while len(got) < 200:
-                m = recv(ws2)
+    with connect(url) as ws:
+        recv(ws)
+        # 200 alerts land in one transaction, so the API's reader gets them in one batch: far more than
+        # this client's queue (5) holds.
+        pipe = store.client.pipeline(transaction=True)
+        for i in range(200):
+            store._publish_alert_global(pipe, "c1", alert(i))
+        sids = [s.decode() for s in pipe.execute()]
+        with pytest.raises(ConnectionClosed) as closed:
+            while True:
+                m = recv(ws)
                 if m["type"] == "alert":
                     got.append(m["stream_id"])
+    assert closed.value.rcvd.code == 1013 and "last_id=" in closed.value.rcvd.reason
+    assert got == sids[: len(got)] and len(got) < 200
+    with connect(f"{url}?last_id={got[-1] if got else '0'}") as ws2:
+        recv(ws2)
+        while len(got) < 200:
+            m = recv(ws2)
+            if m["type"] == "alert":
+                got.append(m["stream_id"])
     assert got == sids
 
 

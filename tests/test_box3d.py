@@ -289,3 +289,31 @@ def test_a_car_with_a_cabin_is_boxed_by_its_body() -> None:
     assert np.median(centre_err) <= 0.15
     assert np.mean(np.array(centre_err) <= 0.3) >= 0.75
     assert np.median(res_cabin) > 10 * np.median(res_box)
+
+
+def test_vanishing_point_ten_million_pixels_away() -> None:
+    """A camera looking straight along the road: lines across it are parallel in the image
+    to 1e-5 px over the frame (vp2 at 10^7 px).  Boxes come out exact from exact outlines,
+    and within the usual tolerance from rasterised ones, on both sides of the road."""
+    cal = Calibration([959.8, -200.0], [1.0e7, -200.0], [960.0, 540.0], 0.05)
+    rng = np.random.default_rng(8)
+    done = 0
+    for cy in (-8.0, -3.5, 0.0, 3.5, 8.0):
+        for _ in range(4):
+            x0, y0 = rng.uniform(15, 45), cy + rng.uniform(-1, 1)
+            length, width, height = VEHICLES[str(rng.choice(list(VEHICLES)))]
+            bounds = np.array([x0, x0 + length, y0, y0 + width, 0.0, height])
+            truth = bounds.reshape(3, 2)[np.arange(3), np.array([[0, 0, 0], [1, 0, 0], [1, 1, 0], [0, 1, 0]] * 2)]
+            truth[4:, 2] = height
+            img = road_to_image(cal, truth)
+            if img.min() < 2 or np.any(img.max(axis=0) > [SIZE[0] - 3, SIZE[1] - 3]):
+                continue
+            exact = box3d_from_contour(img, cal, raise_errors=True)
+            np.testing.assert_allclose(exact.corners, img, atol=1e-3)
+            box = box3d_from_contour(silhouette_contour(img), cal, raise_errors=True)
+            assert np.median(np.linalg.norm(box.corners - img, axis=1)) <= 3.0
+            assert edge_vp_sines(box.corners, cal.vanishing_points_h()).max() < 1e-7
+            if metres_per_pixel(cal, truth[:4, :2].mean(axis=0)) <= 0.05:
+                assert np.linalg.norm(footprint_centre_m(cal, box) - truth[:4, :2].mean(axis=0)) <= 0.15
+            done += 1
+    assert done >= 12

@@ -286,19 +286,22 @@ def test_dashboard_shows_cameras_vehicles_and_alerts_live_and_once(
             await b.wait("document.getElementById('danger').naturalWidth > 0", "the danger-map image")
 
             # The alert: camera name and location, and the crash banner.
-            row1 = f"document.querySelector('#alert-list li[data-alert-id=\"inc-1\"]')"
+            row1 = "document.querySelector('#alert-list li[data-alert-id=\"inc-1\"]')"
             await b.wait(row1, "the first alert")
             assert await b.js(f"{row1}.dataset.streamId") == sid1
             text = await b.js(f"{row1}.innerText")
             for part in (CAM_NAME, "D1, towards Praha", "49.15502, 16.61777", "Crash predicted", "vehicles 7, 9"):
                 assert part in text, (part, text)
-            banner = await b.wait("!document.getElementById('banner').hidden && document.getElementById('banner').innerText", "the crash banner")
+            banner = await b.wait(
+                "!document.getElementById('banner').hidden && document.getElementById('banner').innerText",
+                "the crash banner",
+            )
             assert "CRASH PREDICTED" in banner and CAM_NAME in banner and "49.15502" in banner
 
             # A second alert while the page is open arrives over the WebSocket.
             await b.wait("document.getElementById('conn-alerts').dataset.state === 'open'", "the alert socket")
             sid2 = store.publish_alert(CAM, crash_alert("inc-2", "crash_detected", [9, 12]))
-            row2 = f"document.querySelector('#alert-list li[data-alert-id=\"inc-2\"]')"
+            row2 = "document.querySelector('#alert-list li[data-alert-id=\"inc-2\"]')"
             await b.wait(row2, "the second alert, live")
             assert await b.js(f"{row2}.dataset.via") == "ws" and await b.js(f"{row2}.dataset.streamId") == sid2
             assert "CRASH DETECTED" in await b.js("document.getElementById('banner').innerText")

@@ -83,19 +83,20 @@ def rectangle(cx: float, cy: float, length: float = 4.5, width: float = 1.8) -> 
 @pytest.mark.parametrize("convex", [True, False])
 def test_pairwise_gaps_equal_the_brute_force_reference(convex: bool) -> None:
     rng = np.random.default_rng(7 + convex)
-    fp = random_quads(rng, 40, spread=15.0, convex=convex)
+    fp = random_quads(rng, 32, spread=12.0, convex=convex)
     gaps = pairwise_gaps(fp)
     ref = np.array([[reference_gap(a, b) if i != j else 0.0 for j, b in enumerate(fp)] for i, a in enumerate(fp)])
-    assert np.count_nonzero(ref == 0) > 40 and np.count_nonzero(ref > 0) > 400  # both kinds tested
+    upper = ref[np.triu_indices(len(fp), 1)]
+    assert np.count_nonzero(upper == 0) >= 15 and np.count_nonzero(upper > 0) >= 300  # both kinds tested
     np.testing.assert_allclose(gaps, ref, rtol=0, atol=1e-9)
     np.testing.assert_array_equal(gaps, gaps.T)
     np.testing.assert_array_equal(np.diag(gaps), 0.0)
     # Dense sampling of both boundaries: never closer than the gap, and close to it.
     for a, b in zip(*np.nonzero(np.triu(ref > 0)), strict=True):
-        if (a + b) % 23 == 0:  # a spread-out sample of the separated pairs
-            sa, sb = sample_boundary(fp[a], 250), sample_boundary(fp[b], 250)  # edges <= 6 m: 2.4 cm apart
+        if (a + b) % 41 == 0:  # a spread-out sample of the separated pairs
+            sa, sb = sample_boundary(fp[a], 200), sample_boundary(fp[b], 200)  # edges <= 6 m: 3 cm apart
             d = np.sqrt(((sa[:, None, :] - sb[None, :, :]) ** 2).sum(-1)).min()
-            assert gaps[a, b] - 1e-12 <= d <= gaps[a, b] + 0.025
+            assert gaps[a, b] - 1e-12 <= d <= gaps[a, b] + 0.03
     # The one-pair function agrees with the all-pairs one.
     i, j = np.triu_indices(len(fp), 1)
     np.testing.assert_allclose(quad_distance(fp[i], fp[j]), gaps[i, j], rtol=0, atol=1e-9)

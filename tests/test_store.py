@@ -35,7 +35,9 @@ def camera(name: str = "Gate 4", **kw: object) -> CameraConfig:
 
 
 def alert(i: int, kind: str = "conflict", **kw: object) -> Alert:
-    return Alert(id=f"inc-{i}", type=kind, frame=i, t=i / 25, vehicles=[i, i + 1], location_m=(i, 1.5), severity=0.5, **kw)
+    return Alert(
+        id=f"inc-{i}", type=kind, frame=i, t=i / 25, vehicles=[i, i + 1], location_m=(i, 1.5), severity=0.5, **kw
+    )
 
 
 def vehicle(vid: int, x: float) -> VehicleState:

@@ -714,6 +714,7 @@
     const gaps = nearestGaps(vs);
     // Gaps between neighbours: each nearest pair once, closest points joined.
     const drawn = new Set();
+    const gapLabels = []; // drawn after the vehicles, so footprints never hide them
     ctx.font = "bold 12px system-ui, sans-serif";
     for (const [id, g] of gaps) {
       const key = [id, g.other].sort().join("-");
@@ -727,8 +728,7 @@
       ctx.lineTo(X(g.q[0]), Y(g.q[1]));
       ctx.stroke();
       ctx.setLineDash([]);
-      ctx.fillStyle = close ? "#ff5c5c" : "#c9d1d9";
-      ctx.fillText(`${g.d.toFixed(1)} m`, X((g.p[0] + g.q[0]) / 2) + 4, Y((g.p[1] + g.q[1]) / 2) - 4);
+      gapLabels.push({ text: `${g.d.toFixed(1)} m`, x: X((g.p[0] + g.q[0]) / 2) + 4, y: Y((g.p[1] + g.q[1]) / 2) - 4, close });
     }
 
     const labels = []; // drawn label boxes, so that labels of neighbours do not overprint each other
@@ -777,6 +777,17 @@
       ctx.fillRect(box.x - 2, box.y, box.w + 4, box.h + 2);
       ctx.fillStyle = "#ffffff";
       ctx.fillText(text, box.x, box.y + 12);
+    }
+    const hits = (b) => labels.some((o) => b.x < o.x + o.w && o.x < b.x + b.w && b.y < o.y + o.h && o.y < b.y + b.h);
+    ctx.font = "bold 11px system-ui, sans-serif";
+    for (const gl of gapLabels) {
+      const box = { x: gl.x, y: gl.y - 11, w: ctx.measureText(gl.text).width, h: 12 };
+      for (let k = 0; k < 4 && hits(box); k++) box.y += 12;
+      labels.push(box);
+      ctx.fillStyle = "rgba(13, 17, 23, 0.75)";
+      ctx.fillRect(box.x - 2, box.y, box.w + 4, box.h + 2);
+      ctx.fillStyle = gl.close ? "#ff5c5c" : "#c9d1d9";
+      ctx.fillText(gl.text, box.x, box.y + 10);
     }
     if (!vs.length) {
       ctx.fillStyle = "#7d8590";

@@ -51,7 +51,7 @@ class MotionDetector:
         algorithm: str = "mog2",
         absorb_s: float = 10.0,
         settle_s: float = 3.0,
-        var_threshold: float = 16.0,
+        var_threshold: float = 10.0,
         detect_shadows: bool = True,
         shadow_threshold: float = 0.5,
         warmup_s: float = 2.0,

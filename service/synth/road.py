@@ -45,7 +45,7 @@ class RoadSpec:
     dash_m: float = 3.0
     gap_m: float = 6.0
     dash_phase_m: float = 0.0
-    joint_spacing_m: float = 30.0  # transverse seams across the whole road (expansion joints)
+    joint_spacing_m: float = 25.0  # transverse seams across the whole road (expansion joints)
     lamp_spacing_m: float = 40.0  # street lamps (visible only at night)
 
     @property
@@ -315,10 +315,24 @@ def line_groups(
             run = _visible_run(cam, np.column_stack([np.full_like(ys, x), ys, np.zeros_like(ys)]))
             if run is not None and long_enough(run):
                 seg_v.append(noisy(run))
+    # Dash ends line up across the road (all dashed lines share one phase): the segments
+    # joining the outermost dashed lines at each dash start and end are across the road too.
+    dashed = sorted(m.y for m in road.markings() if m.dashed)
+    if len(dashed) >= 2:
+        k0 = math.ceil((lo - road.dash_phase_m) / road.period)
+        k1 = math.floor((hi - road.dash_phase_m) / road.period)
+        for k in range(k0, k1 + 1):
+            for x in (road.dash_phase_m + k * road.period, road.dash_phase_m + k * road.period + road.dash_m):
+                p = np.array([[x, dashed[0], 0.0], [x, dashed[-1], 0.0]])
+                uv = cam.project(p)
+                inside = np.all(np.isfinite(uv)) and np.all((uv >= 2) & (uv <= [cam.width - 3, cam.height - 3]))
+                if inside and long_enough(p) and np.hypot(x, road.offset_y) <= max_dist:
+                    seg_v.append(noisy(p))
     ref = _reference(cam, road, lo, hi)
     out: dict = {
         "lines_u": seg_u,
         "lines_v": seg_v,
+        "pp": [float(cam.pp[0]), float(cam.pp[1])],
         "image_size": [cam.width, cam.height],
     }
     if ref is not None:

@@ -1,0 +1,78 @@
+"""`crashcast analyze` and `crashcast eval` end to end on a rendered scene with exact truth."""
+
+from __future__ import annotations
+
+import json
+import subprocess
+import sys
+from pathlib import Path
+
+import pytest
+
+from service.schemas import Alert, FrameState
+from service.synth.render import render_scene
+from service.synth.scenes import make_scene
+
+
+def _cli(*args: str, timeout: float = 600) -> subprocess.CompletedProcess:
+    return subprocess.run([sys.executable, "-m", "crashcast", *args], capture_output=True, text=True, timeout=timeout)
+
+
+@pytest.fixture(scope="module")
+def rear_end(tmp_path_factory: pytest.TempPathFactory) -> tuple[Path, Path]:
+    """A 960x540 rear-end scene, analysed once with the noisy-lines calibration."""
+    root = tmp_path_factory.mktemp("rear_end")
+    scene = root / "scene"
+    render_scene(make_scene("rear_end", seed=3, duration=16.0, width=960, height=540), scene, progress=False)
+    out = root / "analyze"
+    res = _cli("analyze", str(scene / "video.mp4"), "-c", str(scene / "lines.json"), "-o", str(out), "-q")
+    assert res.returncode == 0, res.stderr
+    return scene, out
+
+
+def test_outputs_follow_the_formats(rear_end: tuple[Path, Path]) -> None:
+    scene, out = rear_end
+    system = json.loads((out / "system.json").read_text())
+    assert set(system["camera_calibration"]) == {"vp1", "vp2", "pp", "scale"}
+    assert system["cars"], "no vehicle tracked"
+    for car in system["cars"]:
+        assert len(car["frames"]) == len(car["posX"]) == len(car["posY"]) >= 2
+        assert car["frames"] == sorted(car["frames"])
+        assert 0 <= min(car["posX"]) and max(car["posX"]) < 960 and 0 <= min(car["posY"]) and max(car["posY"]) < 540
+        assert isinstance(car["speed_kmh"], float)
+    states = [FrameState.model_validate_json(line) for line in (out / "states.jsonl").read_text().splitlines()]
+    assert [s.frame for s in states] == list(range(len(states))) and len(states) == 16 * 25
+    moving = [v for s in states for v in s.vehicles]
+    assert moving and all(set(v.pred) == {"0.12", "0.24"} for v in moving)
+    for line in (out / "alerts.jsonl").read_text().splitlines():
+        Alert.model_validate_json(line)
+    timing = json.loads((out / "timing.json").read_text())
+    assert timing["frames"] == len(states) and timing["wall_s"] > 0
+    assert {"decode", "detect", "track", "box3d", "kinematics", "danger"} <= set(timing["ms_per_frame"])
+
+
+def test_eval_scores_the_scene_against_truth(rear_end: tuple[Path, Path]) -> None:
+    scene, out = rear_end
+    res = _cli("eval", str(scene), str(out), "--json")
+    assert res.returncode == 0, res.stderr
+    s = json.loads(res.stdout)
+    # Loose floors for one small scene; the suite benchmark measures the real figures.
+    assert s["vehicle_recall"] >= 0.7
+    assert s["speed_abs_kmh"]["median"] < 3.0
+    assert s["distance_rel_along"]["mean"] < 0.02
+    assert s["crashes"] == 1 and s["crashes_detected"] + s["crashes_predicted"] >= 1
+    assert (out / "speed_error_hist.png").stat().st_size > 1000
+
+
+def test_analyze_rejects_bad_input_clearly(tmp_path: Path, rear_end: tuple[Path, Path]) -> None:
+    scene, _ = rear_end
+    res = _cli("analyze", str(tmp_path / "missing.mp4"), "-c", str(scene / "calibration.json"), "-o", str(tmp_path))
+    assert res.returncode == 2 and "does not exist" in res.stderr
+    bad_cal = tmp_path / "cal.json"
+    bad_cal.write_text(json.dumps({"vp1": [10, 10], "vp2": [20, 10], "pp": [480, 270], "scale": 1}))
+    res = _cli("analyze", str(scene / "video.mp4"), "-c", str(bad_cal), "-o", str(tmp_path))
+    assert res.returncode == 2 and ">= 0" in res.stderr
+    res = _cli("analyze", str(scene / "video.mp4"), "-c", str(scene / "calibration.json"), "-o", str(tmp_path), "--detector", "onnx")
+    assert res.returncode == 2 and "--model" in res.stderr
+    res = _cli("analyze", str(scene / "video.mp4"), "-c", str(scene / "calibration.json"), "-o", str(tmp_path), "--roi", "[[1,2]]")
+    assert res.returncode == 2 and "polygon" in res.stderr

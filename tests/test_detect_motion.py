@@ -1,0 +1,263 @@
+"""Motion detector against exact truth: the toy scene (shaded boxes with shadows), the synthetic world of
+`service.synth`, and a smoke run on the real videos."""
+
+from __future__ import annotations
+
+from dataclasses import dataclass, field
+from pathlib import Path
+
+import cv2
+import numpy as np
+import pytest
+from scipy.optimize import linear_sum_assignment
+
+from service.detect import DetectorError, make_detector
+from service.detect.motion import MotionDetector
+from service.detect.onnx_models import box_iou
+from service.detect.toyscene import render_toy_scene
+from service.types import Detection
+
+DATA = Path(__file__).resolve().parents[2] / "shared" / "data"
+W, H = 1280, 720
+FPS = 25.0
+SCORED_FROM_S = 3.0  # after the 2 s warm-up and the first second of settling
+
+
+@dataclass
+class Score:
+    tp: int = 0
+    fn: int = 0
+    fp: int = 0
+    matched: int = 0
+    box_err: list[np.ndarray] = field(default_factory=list)  # detection - truth, matched scored vehicles
+    frames_with_dets_in_warmup: int = 0
+
+    @property
+    def recall(self) -> float:
+        return self.tp / max(self.tp + self.fn, 1)
+
+    @property
+    def precision(self) -> float:
+        return self.matched / max(self.matched + self.fp, 1)
+
+
+def score_frame(sc: Score, dets: list[Detection], truth_boxes: np.ndarray, scored: np.ndarray) -> None:
+    """One-to-one matching at IoU >= 0.5.  Recall over the `scored` truths; a detection is false when it
+    matches nothing and does not overlap an unscored vehicle (partly hidden or cut by the border)."""
+    db = np.array([d.box for d in dets]).reshape(-1, 4)
+    iou = box_iou(db, truth_boxes) if len(db) and len(truth_boxes) else np.zeros((len(db), len(truth_boxes)))
+    r, c = linear_sum_assignment(-iou) if iou.size else (np.zeros(0, int), np.zeros(0, int))
+    good = iou[r, c] >= 0.5
+    match = dict(zip(c[good].tolist(), r[good].tolist(), strict=True))
+    for j in np.flatnonzero(scored):
+        if j in match:
+            sc.tp += 1
+            sc.box_err.append(db[match[j]] - truth_boxes[j])
+        else:
+            sc.fn += 1
+    hit = set(match.values())
+    for i in range(len(db)):
+        if i in hit:
+            sc.matched += 1
+        elif not np.any(iou[i, ~scored] > 0.1):
+            sc.fp += 1
+
+
+def run_toy(detectors: dict[str, MotionDetector], step: int = 1, duration: float = 6.0) -> dict[str, Score]:
+    scores = {k: Score() for k in detectors}
+    for i, (frame, t, truths) in enumerate(render_toy_scene(W, H, duration_s=duration, fps=FPS, seed=3)):
+        if i % step:
+            continue
+        tb = np.array([tr.box for tr in truths]).reshape(-1, 4)
+        scored = np.array([tr.fully_visible for tr in truths], bool)
+        for name, det in detectors.items():
+            dets = det.detect(frame, t)
+            if t < SCORED_FROM_S:
+                scores[name].frames_with_dets_in_warmup += int(bool(dets) and t < det.warmup_s)
+                continue
+            score_frame(scores[name], dets, tb, scored)
+    return scores
+
+
+@pytest.fixture(scope="module")
+def toy() -> dict[str, Score]:
+    return run_toy(
+        {
+            "default": MotionDetector(),
+            "refined": MotionDetector(refine=True),
+            "no_shadow_suppression": MotionDetector(detect_shadows=False),
+        }
+    )
+
+
+def test_recall_and_precision_on_the_toy_scene(toy: dict[str, Score]) -> None:
+    for name in ("default", "refined"):
+        sc = toy[name]
+        assert sc.tp + sc.fn > 200, "the scene must hold enough fully visible vehicles to score"
+        assert sc.recall >= 0.97, (name, sc.recall, sc.tp, sc.fn)
+        assert sc.precision >= 0.97, (name, sc.precision, sc.fp)
+
+
+def test_boxes_exclude_shadows(toy: dict[str, Score]) -> None:
+    """The shadow reaches a quarter of the vehicle's height below it: the box bottom must stay on the vehicle."""
+    for name in ("default", "refined"):
+        err = np.array(toy[name].box_err)
+        assert np.percentile(np.abs(err[:, 3]), 95) <= 3.0, name
+        assert np.percentile(np.abs(err), 90, axis=0).max() <= 4.0, name  # all four sides, work scale 2
+    # the same model keeping MOG2's shadow label as foreground: boxes grow into the shadow
+    err = np.array(toy["no_shadow_suppression"].box_err)
+    assert len(err) == 0 or np.median(err[:, 3]) > 8.0
+
+
+def test_no_detections_during_warm_up(toy: dict[str, Score]) -> None:
+    assert all(sc.frames_with_dets_in_warmup == 0 for sc in toy.values())
+
+
+def test_timestamps_not_frame_counts() -> None:
+    """Every other frame dropped (12.5 fps): learning follows the timestamps, detection is unchanged."""
+    sc = run_toy({"half": MotionDetector()}, step=2, duration=5.0)["half"]
+    assert sc.tp + sc.fn > 100 and sc.recall >= 0.97 and sc.precision >= 0.97
+
+
+def test_contours_are_full_resolution_outlines() -> None:
+    det = MotionDetector(work_width=320)
+    dets, truths = [], []
+    for frame, t, truths in render_toy_scene(W, H, duration_s=3.0, fps=FPS, seed=4):  # noqa: B007 - the last frame
+        dets = det.detect(frame, t)
+    assert dets
+    for d in dets:
+        c = d.contour
+        assert c.ndim == 2 and c.shape[1] == 2 and len(c) >= 4 and c.dtype == np.float64
+        assert np.allclose([c[:, 0].min(), c[:, 1].min(), c[:, 0].max(), c[:, 1].max()], d.box)
+        assert 0 <= d.box[0] < d.box[2] <= W and 0 <= d.box[1] < d.box[3] <= H
+        assert 0.0 < d.score <= 1.0 and d.cls == "car"
+    # the contour encloses its vehicle: its filled area is close to its box's truth (boxes are hexagons)
+    best = {int(np.argmax(box_iou(d.box[None], np.array([tr.box for tr in truths]))[0])): d for d in dets}
+    for j, d in best.items():
+        tb = truths[j].box
+        if truths[j].fully_visible:
+            area = cv2.contourArea(d.contour.astype(np.float32))
+            assert 0.75 * (tb[2] - tb[0]) * (tb[3] - tb[1]) <= area <= 1.05 * (tb[2] - tb[0] + 4) * (tb[3] - tb[1] + 4)
+
+
+def test_sudden_lighting_change_reseeds_instead_of_one_huge_blob() -> None:
+    det = MotionDetector()
+    after: list[int] = []
+    for i, (frame, t, _) in enumerate(render_toy_scene(640, 360, duration_s=7.0, fps=FPS, seed=5)):
+        if t >= 3.0:  # the sun comes out: everything 60 % brighter at once
+            frame = np.clip(frame.astype(np.float32) * 1.6, 0, 255).astype(np.uint8)
+        dets = det.detect(frame, t)
+        if 3.0 <= t < 3.0 + det.warmup_s:
+            assert dets == [], f"frame {i}: detections while re-learning the background"
+        if t >= 5.5:
+            after.append(len(dets))
+        for d in dets:
+            assert (d.box[2] - d.box[0]) * (d.box[3] - d.box[1]) < 0.25 * 640 * 360
+    assert np.mean(after) >= 1.0  # detecting again after the re-seeding
+
+
+def test_knn_backend_also_detects() -> None:
+    sc = run_toy({"knn": MotionDetector(algorithm="knn")}, step=2, duration=4.0)["knn"]
+    assert sc.recall >= 0.9 and sc.precision >= 0.9
+
+
+def test_size_to_class_hook_and_bad_input() -> None:
+    def by_size(box: np.ndarray, area: float) -> str:
+        return "truck" if box[2] - box[0] > 200 else "car"
+
+    det = MotionDetector(size_to_class=by_size)
+    for frame, t, _ in render_toy_scene(W, H, duration_s=3.0, fps=FPS, seed=3):
+        dets = det.detect(frame, t)
+    assert dets and all(d.cls == ("truck" if d.box[2] - d.box[0] > 200 else "car") for d in dets)
+    bad = MotionDetector(size_to_class=lambda b, a: "tank", warmup_s=0.0)
+    bad.detect(frame, 0.0)
+    with pytest.raises(DetectorError, match="size_to_class returned 'tank'"):
+        for k in range(1, 10):
+            shifted = np.roll(frame, 40 * k, axis=1)
+            bad.detect(shifted, 0.04 * k)
+    with pytest.raises(DetectorError, match=r"\(H, W, 3\) BGR uint8"):
+        det.detect(frame.astype(np.float32), 10.0)
+    with pytest.raises(DetectorError, match="frame size changed from 1280x720 to 640x360"):
+        det.detect(np.zeros((360, 640, 3), np.uint8), 10.0)
+
+
+def test_factory_and_options() -> None:
+    det = make_detector("motion", work_width=480, algorithm="knn")
+    assert isinstance(det, MotionDetector) and det.work_width == 480
+    with pytest.raises(DetectorError, match="unknown motion detector option.*work_widht.*accepted options: work_width"):
+        make_detector("motion", work_widht=480)
+    with pytest.raises(DetectorError, match="unknown detector kind 'yolo'; expected one of motion, onnx"):
+        make_detector("yolo")
+    with pytest.raises(DetectorError, match="'mog2' or 'knn'"):
+        MotionDetector(algorithm="gmg")
+
+
+# -- the synthetic world ------------------------------------------------------------------------------------
+
+
+def test_synthetic_world_scene(tmp_path: Path) -> None:
+    """`service.synth`'s steady scene at 960x540: isolated, fully visible vehicles of a measurable size."""
+    synth = pytest.importorskip("service.synth")
+    spec = synth.make_scene("steady", seed=5, duration=8, width=960, height=540)
+    result = synth.render_scene(spec, tmp_path, progress=False)
+    truth = result.truth
+    per_frame: dict[int, list] = {}
+    for v in truth.vehicles:
+        for k, f in enumerate(v.frame):
+            per_frame.setdefault(f, []).append((v.image_box[k], v.fully_visible[k]))
+    det = MotionDetector()
+    cap = cv2.VideoCapture(str(tmp_path / "video.mp4"))
+    sc = Score()
+    f = 0
+    while True:
+        ok, frame = cap.read()
+        if not ok:
+            break
+        t = f / truth.fps
+        dets = det.detect(frame, t)
+        if t >= det.warmup_s + 2.5:  # the seed's ghosts of slow, far vehicles have faded
+            rows = per_frame.get(f, [])
+            tb = np.array([r[0] for r in rows], dtype=np.float64).reshape(-1, 4)
+            area = (tb[:, 2] - tb[:, 0]) * (tb[:, 3] - tb[:, 1])
+            grown = tb + np.array([-6.0, -6.0, 6.0, 6.0])  # isolated: no other vehicle within 6 px
+            near = box_iou(grown, tb) > 0
+            np.fill_diagonal(near, False)
+            scored = np.array([r[1] for r in rows], bool) & (area >= 800) & ~near.any(axis=1)
+            score_frame(sc, dets, tb, scored)
+        f += 1
+    cap.release()
+    assert f == spec.n_frames and sc.tp + sc.fn > 80
+    assert sc.recall >= 0.9, (sc.recall, sc.tp, sc.fn)
+    assert sc.precision >= 0.95, (sc.precision, sc.fp)
+    err = np.array(sc.box_err)
+    assert np.median(np.abs(err), axis=0).max() <= 2.0
+
+
+# -- real videos ----------------------------------------------------------------------------------------------
+
+
+VIDEOS = sorted((DATA / "videos").glob("*")) if (DATA / "videos").is_dir() else []
+
+
+@pytest.mark.skipif(not VIDEOS, reason=f"no real videos in {DATA / 'videos'}")
+@pytest.mark.parametrize("video", VIDEOS, ids=lambda p: p.name)
+def test_real_video_smoke(video: Path) -> None:
+    cap = cv2.VideoCapture(str(video))
+    fps = cap.get(cv2.CAP_PROP_FPS) or 25.0
+    det = MotionDetector()
+    counts = []
+    for i in range(int(fps * 6)):
+        ok, frame = cap.read()
+        if not ok:
+            break
+        dets = det.detect(frame, i / fps)
+        h, w = frame.shape[:2]
+        if i / fps >= det.warmup_s + 1.0:
+            counts.append(len(dets))
+            for d in dets:
+                assert 0 <= d.box[0] <= d.box[2] <= w and 0 <= d.box[1] <= d.box[3] <= h
+                assert (d.box[2] - d.box[0]) * (d.box[3] - d.box[1]) < 0.3 * w * h  # vehicles, not the scene
+    cap.release()
+    assert len(counts) > 30
+    counts_a = np.array(counts)
+    assert (counts_a > 0).mean() >= 0.8 and 0.8 <= counts_a.mean() <= 25, (video.name, counts_a.mean())
