@@ -9,7 +9,7 @@ from pathlib import Path
 import numpy as np
 import typer
 
-from crashcast import cmd_analyze, cmd_brno, cmd_evalcmd, cmd_service_cmds, cmd_synth, cmd_worker
+from crashcast import cmd_analyze, cmd_brno, cmd_evalcmd, cmd_service_cmds, cmd_synth, cmd_up, cmd_worker
 from service.calibration import CalibrationError
 from service.calibration_file import calibration_from_dict, load_calibration
 from service.geometry import road_distance
@@ -69,7 +69,7 @@ def measure(
     typer.echo(json.dumps([None if not np.isfinite(d) else float(d) for d in dist]))
 
 
-for _module in (cmd_synth, cmd_analyze, cmd_evalcmd, cmd_brno, cmd_service_cmds, cmd_worker):
+for _module in (cmd_synth, cmd_analyze, cmd_evalcmd, cmd_brno, cmd_service_cmds, cmd_worker, cmd_up):
     _module.register(app)
 
 
