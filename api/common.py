@@ -22,3 +22,9 @@ async def camera_or_404(store: AsyncStore, cam_id: str) -> tuple[CameraConfig, i
     if found is None:
         raise HTTPException(404, f"unknown camera {cam_id!r}: create it with PUT /api/v1/cameras/{cam_id}")
     return found
+
+
+async def exists_or_404(store: AsyncStore, cam_id: str) -> None:
+    """Like `camera_or_404` without reading (and validating) the config: for the hot read paths."""
+    if not await store.camera_exists(cam_id):
+        raise HTTPException(404, f"unknown camera {cam_id!r}: create it with PUT /api/v1/cameras/{cam_id}")

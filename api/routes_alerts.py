@@ -8,7 +8,7 @@ from fastapi import APIRouter, Depends, HTTPException, Query, Request
 from pydantic import BaseModel, Field
 
 from api.auth import require
-from api.common import CAM_ID_PATTERN, camera_or_404, store_of
+from api.common import CAM_ID_PATTERN, exists_or_404, store_of
 from service.schemas import ALERT_TYPES, Alert
 
 router = APIRouter(tags=["alerts"], dependencies=[Depends(require("viewer"))])
@@ -56,7 +56,7 @@ async def list_alerts(
     store = store_of(request)
     types = parse_types(type)
     if camera is not None:
-        await camera_or_404(store, camera)
+        await exists_or_404(store, camera)
     if since is not None and before is not None:
         raise HTTPException(422, "give 'since' or 'before', not both")
     try:

@@ -14,7 +14,7 @@ from pydantic import BaseModel, Field
 from starlette.concurrency import run_in_threadpool
 
 from api.auth import require
-from api.common import CamId, camera_or_404, store_of
+from api.common import CamId, exists_or_404, store_of
 from api.render import danger_png
 from service.gaps import pairwise_gaps
 from service.schemas import FrameState
@@ -24,7 +24,7 @@ router = APIRouter(tags=["live"], dependencies=[Depends(require("viewer"))])
 
 async def _latest(request: Request, cam_id: str) -> FrameState:
     store = store_of(request)
-    await camera_or_404(store, cam_id)
+    await exists_or_404(store, cam_id)
     state = await store.latest_state(cam_id)
     if state is None:
         raise HTTPException(404, f"no live state for camera {cam_id!r} (no worker has published a frame recently)")
@@ -37,8 +37,13 @@ async def _latest(request: Request, cam_id: str) -> FrameState:
     summary="The latest frame's vehicles: positions (m), speeds (km/h), footprints, predictions",
     description="Same fields as a line of states.jsonl.",
 )
-async def vehicles(cam_id: CamId, request: Request) -> FrameState:
-    return await _latest(request, cam_id)
+async def vehicles(cam_id: CamId, request: Request) -> Response:
+    store = store_of(request)
+    await exists_or_404(store, cam_id)
+    raw = await store.latest_state_raw(cam_id)
+    if raw is None:
+        raise HTTPException(404, f"no live state for camera {cam_id!r} (no worker has published a frame recently)")
+    return Response(raw, media_type="application/json", headers={"Cache-Control": "no-store"})
 
 
 class GapPair(BaseModel):
@@ -95,7 +100,7 @@ async def gaps(
 
 async def _danger(request: Request, cam_id: str) -> dict[str, Any]:
     store = store_of(request)
-    await camera_or_404(store, cam_id)
+    await exists_or_404(store, cam_id)
     snap = await store.get_danger_map(cam_id)
     if snap is None:
         raise HTTPException(404, f"no danger map for camera {cam_id!r} yet")
@@ -130,7 +135,7 @@ async def hotspots(
     cam_id: CamId, request: Request, top: int = Query(100, ge=1, le=10000, description="how many cells")
 ) -> dict[str, Any]:
     store = store_of(request)
-    await camera_or_404(store, cam_id)
+    await exists_or_404(store, cam_id)
     return {"camera": cam_id, **(await store.hotspots(cam_id, top))}
 
 
@@ -142,7 +147,7 @@ async def hotspots(
 )
 async def frame_jpg(cam_id: CamId, request: Request) -> Response:
     store = store_of(request)
-    await camera_or_404(store, cam_id)
+    await exists_or_404(store, cam_id)
     jpeg = await store.get_frame_jpeg(cam_id)
     if jpeg is None:
         raise HTTPException(404, f"no frame for camera {cam_id!r} (no worker has published one recently)")
@@ -165,7 +170,7 @@ async def stream_mjpg(
     max_frames: int | None = Query(None, ge=1, description="end the stream after this many frames"),
 ) -> StreamingResponse:
     store = store_of(request)
-    await camera_or_404(store, cam_id)
+    await exists_or_404(store, cam_id)
 
     async def gen() -> AsyncIterator[bytes]:
         last_seq, sent, period = -1, 0, 1.0 / fps

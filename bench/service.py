@@ -20,6 +20,7 @@ from __future__ import annotations
 
 import argparse
 import asyncio
+import contextlib
 import json
 import os
 import subprocess
@@ -56,6 +57,12 @@ def frame_state(frame: int, n: int = 20) -> FrameState:
             )
         )  # fmt: skip
     return FrameState(frame=frame, t=frame / 25.0, vehicles=vs, camera="c1", captured_at=time.time())
+
+
+def cpu_seconds(pid: int) -> float:
+    """User + system CPU time of a process (Linux /proc): the server's own cost, whatever the machine's load."""
+    fields = Path(f"/proc/{pid}/stat").read_text().rsplit(")", 1)[1].split()
+    return (int(fields[11]) + int(fields[12])) / os.sysconf("SC_CLK_TCK")
 
 
 def pct(values: list[float], q: float) -> float:
@@ -151,10 +158,8 @@ async def ws_fanout(base: str, store: Store, clients: int, alerts: int) -> dict[
         sid = await loop.run_in_executor(None, store.publish_alert, "c1", a)
         sent_at.setdefault(sid, time.perf_counter())
         await asyncio.sleep(0.02)
-    try:
+    with contextlib.suppress(TimeoutError):
         await asyncio.wait_for(done.wait(), 60)
-    except TimeoutError:
-        pass
     took = time.perf_counter() - t0
     for t in tasks:
         t.cancel()
@@ -206,17 +211,25 @@ def main() -> None:
         client.persist(store.keys.cam("c1", "latest"))  # no TTL during the run
         proc, base = start_api(srv.url)
         try:
-            print(f"API: {base} (own process), Redis {srv.url}; {os.cpu_count()} CPUs")
+            load = os.getloadavg()[0]
+            print(f"API: {base} (own process), Redis {srv.url}; {os.cpu_count()} CPUs, load average {load:.1f}")
+            c0 = cpu_seconds(proc.pid)
             g = asyncio.run(get_throughput(base, args.seconds, args.concurrency))
+            n_req = g["rps"] * args.seconds
+            cpu_req = (cpu_seconds(proc.pid) - c0) / max(1.0, n_req)
             print(
                 f"live-state GET /cameras/c1/vehicles (20 vehicles), {args.concurrency} concurrent: "
-                f"{g['rps']:.0f} req/s, p50 {g['p50_ms']:.1f} ms, p99 {g['p99_ms']:.1f} ms, errors {g['errors']}"
+                f"{g['rps']:.0f} req/s, p50 {g['p50_ms']:.1f} ms, p99 {g['p99_ms']:.1f} ms, errors {g['errors']}; "
+                f"API CPU {cpu_req * 1e3:.2f} ms/request (= {1 / cpu_req:.0f} req/s per core)"
             )
+            c0 = cpu_seconds(proc.pid)
             w = asyncio.run(ws_fanout(base, store, args.clients, args.alerts))
+            cpu_msg = (cpu_seconds(proc.pid) - c0) / max(1, w["delivered"])
             print(
                 f"WebSocket fan-out: {w['clients']} clients x {w['alerts']} alerts: delivered {w['delivered']}/"
                 f"{w['expected']}, duplicates {w['duplicates']}, publish->client p50 {w['p50_ms']:.1f} ms, "
-                f"p99 {w['p99_ms']:.1f} ms, {w['msgs_per_s']:.0f} msgs/s"
+                f"p99 {w['p99_ms']:.1f} ms, {w['msgs_per_s']:.0f} msgs/s; API CPU {cpu_msg * 1e6:.0f} us/message "
+                "(incl. the 200 handshakes)"
             )
         finally:
             proc.terminate()

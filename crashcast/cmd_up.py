@@ -65,8 +65,9 @@ def load_cameras_file(path: Path) -> dict[str, Any]:
         src = entry.get("source")
         if isinstance(src, str) and "://" not in src:
             p, _, query = src.partition("?")
-            if not Path(p).is_absolute():
-                entry["source"] = str((base / p).resolve()) + (f"?{query}" if query else "")
+            full = Path(p) if Path(p).is_absolute() else (base / p).resolve()
+            # Options such as ?loop=1 are only parsed from file:// URLs.
+            entry["source"] = f"file://{full}?{query}" if query else str(full)
         try:
             out[cam_id] = CameraConfig.model_validate(entry)
         except ValidationError as err:

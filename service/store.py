@@ -309,6 +309,14 @@ class _Ops:
         p.set(k.cam(cam_id, "latest"), body, px=self.latest_ttl_ms)
         return lambda r: _s(r[0])
 
+    def _latest_state_raw(self, p: Any, cam_id: str) -> Parser[bytes | None]:
+        p.get(self.keys.cam(cam_id, "latest"))
+        return lambda r: None if r[0] is None else bytes(r[0])
+
+    def _camera_exists(self, p: Any, cam_id: str) -> Parser[bool]:
+        p.exists(self.keys.cam(check_camera_id(cam_id), "config"))
+        return lambda r: bool(r[0])
+
     def _latest_state(self, p: Any, cam_id: str) -> Parser[FrameState | None]:
         p.get(self.keys.cam(cam_id, "latest"))
         return lambda r: None if r[0] is None else FrameState.model_validate_json(r[0])
@@ -794,6 +802,13 @@ class AsyncStore(_Ops):
 
     async def latest_state(self, cam_id: str) -> FrameState | None:
         return await self._run(self._latest_state, cam_id)
+
+    async def latest_state_raw(self, cam_id: str) -> bytes | None:
+        """The latest `FrameState` JSON as stored (served as is: no parse and re-serialise per request)."""
+        return await self._run(self._latest_state_raw, cam_id)
+
+    async def camera_exists(self, cam_id: str) -> bool:
+        return await self._run(self._camera_exists, cam_id)
 
     async def get_danger_map(self, cam_id: str) -> dict[str, Any] | None:
         return await self._run(self._get_danger_map, cam_id)

@@ -50,9 +50,45 @@ def _chromium() -> str | None:
 
 
 CHROMIUM = _chromium()
-pytestmark = pytest.mark.skipif(
+needs_chromium = pytest.mark.skipif(
     CHROMIUM is None, reason="needs a Chromium binary (apt-get install -y chromium, or set CRASHCAST_CHROMIUM)"
 )
+
+
+def test_dashboard_routes_serve_only_the_dashboard_files() -> None:
+    import httpx
+    from fastapi import FastAPI
+
+    from api.routes_dashboard import DASHBOARD_DIR, dashboard_router
+
+    app = FastAPI()
+    app.include_router(dashboard_router())
+
+    async def check() -> None:
+        transport = httpx.ASGITransport(app=app)
+        async with httpx.AsyncClient(transport=transport, base_url="http://dash") as client:
+            r = await client.get("/")
+            assert r.status_code == 307 and r.headers["location"] == "/dashboard/"
+            assert (await client.get("/dashboard")).headers["location"] == "/dashboard/"
+            for path, ctype, name in [
+                ("/dashboard/", "text/html", "index.html"),
+                ("/dashboard/app.js", "text/javascript", "app.js"),
+                ("/dashboard/style.css", "text/css", "style.css"),
+            ]:
+                r = await client.get(path)
+                assert r.status_code == 200 and r.headers["content-type"].startswith(ctype), path
+                assert r.content == (DASHBOARD_DIR / name).read_bytes()
+                # Same-origin only: no CDN, no external fonts, no inline script.
+                csp = r.headers["content-security-policy"]
+                assert "script-src 'self'" in csp and "connect-src 'self'" in csp
+                assert r.headers["x-content-type-options"] == "nosniff"
+            html = (await client.get("/dashboard/")).text
+            assert "http://" not in html and "https://" not in html and "<script>" not in html
+            for path in ("/dashboard/nope.js", "/dashboard/..%2Froutes_dashboard.py", "/dashboard/%2E%2E%2Fapp.py"):
+                assert (await client.get(path)).status_code == 404, path
+            assert "app.js" in (await client.get("/dashboard/nope.js")).json()["detail"]
+
+    asyncio.run(check())
 
 
 # ---------------------------------------------------------------------------- a minimal DevTools client
@@ -150,9 +186,21 @@ class Browser:
             f"page errors {self.errors()}; page text:\n{body}"
         )
 
+    async def _loaded(self, start: Callable[[], Any], what: str) -> None:
+        """Run ``start`` (a navigation) and wait for the load event of the new document, not the old one's."""
+        mark = len(self.events)
+        await start()
+        deadline = time.monotonic() + 20
+        while not any(e["method"] == "Page.loadEventFired" for e in self.events[mark:]):
+            if time.monotonic() > deadline:
+                raise AssertionError(f"timed out waiting for {what} to load")
+            await asyncio.sleep(0.05)
+
     async def goto(self, url: str) -> None:
-        await self.send("Page.navigate", url=url)
-        await self.wait("document.readyState === 'complete'", f"{url} to load")
+        await self._loaded(lambda: self.send("Page.navigate", url=url), url)
+
+    async def reload(self) -> None:
+        await self._loaded(lambda: self.send("Page.reload"), "the reload")
 
     def errors(self) -> list[str]:
         out = []
@@ -213,6 +261,7 @@ def _ensure_dashboard(srv: ApiServer) -> None:
         app.include_router(dashboard_router())
 
 
+@needs_chromium
 def test_dashboard_shows_cameras_vehicles_and_alerts_live_and_once(
     api_server: Callable[..., ApiServer], store: Store, tmp_path: Path
 ) -> None:
@@ -325,8 +374,7 @@ def test_dashboard_shows_cameras_vehicles_and_alerts_live_and_once(
             assert "CRASH PREDICTED" not in banner and "CRASH DETECTED" in banner
 
             # Reload: the same two alerts, each once, the acknowledgement kept.
-            await b.send("Page.reload")
-            await b.wait("document.readyState === 'complete' && window.crashcast", "the reload")
+            await b.reload()
             await b.wait("document.getElementById('conn-alerts').dataset.state === 'open'", "the socket again")
             await asyncio.sleep(0.5)  # anything the server would (wrongly) replay arrives within this
             feed = await b.js(rows_js("#alert-list li", ["data-alert-id", "data-stream-id"]))

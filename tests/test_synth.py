@@ -18,7 +18,7 @@ from service.synth import SCENES, SceneError, load_truth, make_scene, render_sce
 from service.synth.suite import CAMERAS, SUITE
 from service.synth.truth import SceneTruth
 
-SMALL = {"width": 480, "height": 270}
+SMALL = {"width": 320, "height": 180}
 
 
 def read_frames(path: Path) -> list[np.ndarray]:
@@ -39,7 +39,7 @@ def scenes(tmp_path_factory: pytest.TempPathFactory) -> dict[str, tuple[Path, Sc
     out = {}
     for name in SCENES:
         d = tmp_path_factory.mktemp(name)
-        render_scene(make_scene(name, seed=7, duration=10.0, **SMALL), d, progress=False)
+        render_scene(make_scene(name, seed=7, duration=8.0, **SMALL), d, progress=False)
         out[name] = (d, load_truth(d))
     return out
 
@@ -80,9 +80,9 @@ def test_same_seed_same_scene_and_other_seed_other_scene(tmp_path: Path) -> None
 def test_video_has_the_promised_frames_and_size(scenes) -> None:
     d, truth = scenes["steady"]
     frames = read_frames(d / "video.mp4")
-    assert len(frames) == truth.n_frames == 250
-    assert frames[0].shape == (270, 480, 3)
-    assert truth.image_size == (480, 270)
+    assert len(frames) == truth.n_frames == 200
+    assert frames[0].shape == (180, 320, 3)
+    assert truth.image_size == (320, 180)
     # the vehicles are drawn: frames differ over time where the traffic is
     assert np.abs(frames[0].astype(int) - frames[100].astype(int)).max() > 50
 
@@ -113,9 +113,10 @@ def test_box3d_is_the_camera_projection_of_the_truth_box(scenes, name: str) -> N
             if v.box3d_px[k] is None:
                 continue
             box = world_box(truth, v, k)
-            np.testing.assert_allclose(np.asarray(v.box3d_px[k]), cam.project(box), atol=2e-3)
+            np.testing.assert_allclose(np.asarray(v.box3d_px[k]), cam.project(box), atol=1e-3)
             # crashcast's geometry maps the bottom corners back onto the truth footprint
-            np.testing.assert_allclose(image_to_road(cal, np.asarray(v.box3d_px[k][:4])), v.footprint_m[k], atol=1e-3)
+            far = max(1.0, float(np.hypot(v.x_m[k], v.y_m[k])) / 50.0)  # footprints are rounded to 10 um
+            np.testing.assert_allclose(image_to_road(cal, np.asarray(v.box3d_px[k][:4])), v.footprint_m[k], atol=1e-4 * far)
             centre = np.mean(v.footprint_m[k], axis=0)
             assert centre == pytest.approx([v.x_m[k], v.y_m[k]], abs=1e-4)
             checked += 1
@@ -128,7 +129,7 @@ def test_visibility_fields_are_consistent(scenes) -> None:
     for v in truth.vehicles:
         for k in range(len(v.frame)):
             x1, y1, x2, y2 = v.image_box[k]
-            assert 0 <= x1 <= x2 <= 479 and 0 <= y1 <= y2 <= 269
+            assert 0 <= x1 <= x2 <= 319 and 0 <= y1 <= y2 <= 179
             assert 0.0 <= v.visible_frac[k] <= 1.0
             if v.fully_visible[k]:
                 assert v.visible_frac[k] == 1.0
@@ -182,7 +183,7 @@ def test_crash_footprints_touch_at_the_collision_time_and_not_before(scenes, nam
     assert len(truth.collisions) == 1
     c = truth.collisions[0]
     assert c.type == name
-    assert 3.0 < c.t < 8.0  # scripted for mid-scene
+    assert 2.5 < c.t < 6.0  # scripted for mid-scene (4 s)
     assert c.frame == int(np.ceil(c.t * truth.fps))
     fa, fb = (np.asarray(q) for q in c.footprints_m)
     assert float(quad_distance(fa, fb)) < 1e-6  # touching at the contact instant
@@ -225,7 +226,7 @@ def test_stopped_vehicle_stands_still_in_a_live_lane_and_traffic_passes(scenes) 
     v = truth.vehicle(stop.id)
     t = np.asarray(v.t)
     after = t > stop.t_stop + 1e-6
-    assert after.sum() > 25
+    assert after.sum() > 20
     assert np.all(np.asarray(v.speed_kmh)[after] == 0.0)
     assert np.ptp(np.asarray(v.x_m)[after]) == 0.0 and np.ptp(np.asarray(v.y_m)[after]) == 0.0
     lane = v.lane[-1]

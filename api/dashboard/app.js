@@ -140,9 +140,12 @@
 
   async function api(path, opts = {}) {
     const headers = Object.assign({}, opts.headers || {});
-    if (state.token) headers.Authorization = `Bearer ${state.token}`;
+    const token = state.token;
+    if (token) headers.Authorization = `Bearer ${token}`;
     const r = await fetch(API + path, { cache: "no-store", ...opts, headers });
     if (r.status === 401) {
+      // A refusal of a key the operator has since replaced says nothing about the new one.
+      if (token !== state.token) throw new AuthError("stale key");
       let detail = "This API needs a key.";
       try {
         detail = (await r.json()).detail || detail;

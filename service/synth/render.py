@@ -447,7 +447,7 @@ def render_scene(spec: SceneSpec, out_dir: str | Path, progress: bool = True, wr
             vt.footprint_m.append([(round(float(p[0]), 5), round(float(p[1]), 5)) for p in fp])
             vt.image_box.append(tuple(round(c, 3) for c in info["image_box"]))
             vt.box3d_px.append(
-                None if v.box_px is None else [(round(float(p[0]), 4), round(float(p[1]), 4)) for p in v.box_px]
+                None if v.box_px is None else [(round(float(p[0]), 6), round(float(p[1]), 6)) for p in v.box_px]
             )
             vt.visible_frac.append(round(info["visible_frac"], 4))
             vt.fully_visible.append(bool(info["fully_visible"]))
