@@ -220,6 +220,12 @@ def build_app(settings: Settings, store: AsyncStore | None = None) -> FastAPI:
         app.include_router(router, prefix=PREFIX)
     app.include_router(ws.router, prefix=PREFIX)
     app.include_router(health)  # /healthz and /readyz at the root too
+    try:  # the control-room dashboard (static files) at / and /dashboard/, when installed
+        from api.routes_dashboard import dashboard_router
+
+        app.include_router(dashboard_router())
+    except (ImportError, FileNotFoundError) as err:
+        log.warning("dashboard not served: %s", err)
 
     origins = [o.strip() for o in settings.cors_origins.split(",") if o.strip()]
     if origins:
@@ -236,10 +242,24 @@ def build_app(settings: Settings, store: AsyncStore | None = None) -> FastAPI:
 
 def run_api(settings: Settings, host: str = "127.0.0.1", port: int = 8000, data_dir: str | None = None) -> None:
     """Serve the API with uvicorn; with no ``redis_url`` an embedded Redis is started (and stopped)."""
+    import signal
+    import threading
+
     import uvicorn
 
     from service.redis_server import redis_for
 
-    with redis_for(settings, data_dir) as url:
-        app = build_app(settings.model_copy(update={"redis_url": url}))
-        uvicorn.run(app, host=host, port=port, log_level=settings.log_level, proxy_headers=False)
+    def _exit(signum: int, frame: object) -> None:
+        raise SystemExit(128 + signum)
+
+    # uvicorn shuts down gracefully on SIGTERM and then re-raises the signal; turning it into
+    # SystemExit lets the embedded Redis be stopped (with a save) on the way out.
+    main = threading.current_thread() is threading.main_thread()
+    previous = signal.signal(signal.SIGTERM, _exit) if main else None
+    try:
+        with redis_for(settings, data_dir) as url:
+            app = build_app(settings.model_copy(update={"redis_url": url}))
+            uvicorn.run(app, host=host, port=port, log_level=settings.log_level, proxy_headers=False)
+    finally:
+        if main:
+            signal.signal(signal.SIGTERM, previous)

@@ -11,15 +11,22 @@ from __future__ import annotations
 
 import argparse
 import json
+import sys
 import tempfile
 from pathlib import Path
 
-import cv2
-import numpy as np
+# Run as a script, bench/ is first on sys.path and a bench/service.py would shadow the
+# `service` package: import from the repository root instead.
+_HERE = Path(__file__).resolve().parent
+sys.path[:] = [p for p in sys.path if Path(p or ".").resolve() != _HERE]
+sys.path.insert(0, str(_HERE.parent))
 
-from service.calibration_file import load_calibration
-from service.overlay import draw_road_grid
-from service.synth import load_truth, make_scene, render_scene
+import cv2  # noqa: E402
+import numpy as np  # noqa: E402
+
+from service.calibration_file import load_calibration  # noqa: E402
+from service.overlay import draw_road_grid  # noqa: E402
+from service.synth import load_truth, make_scene, render_scene  # noqa: E402
 
 
 def main() -> None:

@@ -50,9 +50,10 @@ class DangerConfig(BaseModel):
         None, description="(x_min, x_max, y_min, y_max) of the road grid; None follows the vehicles"
     )
     map_max_horizon_s: Pos = Field(
-        1.0,
-        description="danger map at every prediction horizon up to this; longer horizons predict ordinary "
-        "approaches that end in braking (TTC 1.5-2 s is a conflict, not yet a crash)",
+        1.5,
+        description="danger map at every prediction horizon up to this (the kinematics should predict at "
+        "1.5 s or so); on the synthetic world 1.5 s gives crash warnings 0.6-1.4 s ahead and no false ones, "
+        "while longer horizons mostly predict ordinary approaches that end in braking",
     )
     crash_danger: Prob = Field(0.5, description="crash_predicted when a cell's danger reaches this")
     crash_predicted_sustain_s: NonNeg = Field(0.08, description="danger must stay high this long")

@@ -23,6 +23,7 @@ from scipy import ndimage
 from scipy.sparse.csgraph import connected_components
 
 from service.danger_config import DangerConfig
+from service.gaps import quad_distance
 from service.safety import VehicleBatch, inside_convex
 
 _ONE = 1.0 - 1e-12  # occupancy this close to 1 is certain
@@ -35,7 +36,8 @@ class CrashPrediction:
     pair: tuple[int, int]  # vehicle ids, ascending
     horizon_s: float  # earliest horizon at which the threshold is reached
     danger: float  # highest danger over the horizons
-    location: tuple[float, float]  # road point (m) of the peak at ``horizon_s``
+    location: tuple[float, float]  # road point (m): the predicted contact, else the danger peak at ``horizon_s``
+    contact_s: float | None = None  # when the predicted (mean) footprints first touch, if they do by ``horizon_s``
 
 
 @dataclass
@@ -275,7 +277,37 @@ def danger_map(batch: VehicleBatch, cfg: DangerConfig | None = None, keep_grid: 
             w, h = canvas[g, 2:]
             layers.append((danger[start[g] : start[g] + w * h].reshape(h, w), canvas[g, :2]))
         grid = _merge_layers(layers, c)
-    return DangerMapResult(hz, peak, peak_xy, sorted(preds.values(), key=lambda pr: pr.pair), grid)
+    out = sorted(preds.values(), key=lambda pr: pr.pair)
+    _refine_contacts(batch, out)
+    return DangerMapResult(hz, peak, peak_xy, out, grid)
+
+
+def _refine_contacts(batch: VehicleBatch, preds: list[CrashPrediction], steps: int = 48) -> None:
+    """Time and place of the first contact of the predicted mean footprints, between the horizons.
+
+    The horizons are coarse (a crash found at 1.5 s may begin at 0.9 s, 20 m before the overlap
+    seen at 1.5 s), so the mean trajectories are interpolated finely up to the horizon and the
+    first touching step gives ``contact_s`` and the location (midway between the two centres).
+    """
+    if not preds:
+        return
+    index = {int(v): k for k, v in enumerate(batch.ids.tolist())}
+    hz = np.concatenate([[0.0], batch.horizons])
+    for pr in preds:
+        i, j = index[pr.pair[0]], index[pr.pair[1]]
+        tau = np.linspace(0.0, pr.horizon_s, steps + 1)
+        means = []
+        for k in (i, j):
+            path = np.concatenate([batch.pos[k][None], batch.pred_mean[k]], axis=0)  # (H+1, 2)
+            means.append(np.stack([np.interp(tau, hz, path[:, 0]), np.interp(tau, hz, path[:, 1])], axis=1))
+        fa = batch.footprint[i][None] + (means[0] - batch.pos[i])[:, None, :]
+        fb = batch.footprint[j][None] + (means[1] - batch.pos[j])[:, None, :]
+        touch = np.nonzero(quad_distance(fa, fb) <= 0.0)[0]
+        if len(touch):
+            k = int(touch[0])
+            pr.contact_s = float(tau[k])
+            mid = 0.5 * (means[0][k] + means[1][k])
+            pr.location = (float(mid[0]), float(mid[1]))
 
 
 def _merge_layers(layers: list[tuple[np.ndarray, np.ndarray]], cell: float) -> DangerGrid:

@@ -581,6 +581,7 @@ class EventEngine:
             m = self._pair_dict(batch, pm, i, j)
             m["danger"] = pr.danger
             m["horizon_s"] = pr.horizon_s
+            m["contact_in_s"] = pr.contact_s
             self._emit(out, key, "crash_predicted", pr.pair, frame, t, pr.danger, pr.location, m)
 
     def _stopped(self, out, frame, t, batch: VehicleBatch, valid: np.ndarray) -> None:

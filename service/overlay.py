@@ -90,12 +90,19 @@ def draw_road_grid(
         s = np.linspace(olo, ohi, samples)
         for k in ticks(lo, hi):
             val = k * step_m
-            pts = np.column_stack([np.full(samples, val), s]) if axis == 0 else np.column_stack([s, np.full(samples, val)])
+            pts = (
+                np.column_stack([np.full(samples, val), s])
+                if axis == 0
+                else np.column_stack([s, np.full(samples, val)])
+            )
             major = k % ratio == 0
             for run in _polyline(cal, pts, w, h):
                 cv2.polylines(overlay, [run], False, colour, 2 if major else 1, cv2.LINE_AA, 4)
             if major and labels:
-                anchor = road_to_image(cal, pts[len(pts) // 2 : len(pts) // 2 + 1])[0]
+                # x labels near one edge of the grid, y labels a fifth of the way along it, so
+                # that the two families of labels do not pile up on each other
+                at = 4 if axis == 0 else len(pts) // 5
+                anchor = road_to_image(cal, pts[at : at + 1])[0]
                 name = f"x={val:g} m" if axis == 0 else f"y={val:g} m"
                 label_pts.append((name, anchor))
     out = cv2.addWeighted(overlay, 0.75, out, 0.25, 0.0)

@@ -177,7 +177,14 @@ class EmbeddedRedis:
             args += ["--port", str(self.port), "--bind", "127.0.0.1"]
         preexec = _die_with_parent if sys.platform.startswith("linux") else None
         self.proc = subprocess.Popen(  # noqa: S603 - fixed argv, our own binary
-            args, stdin=subprocess.DEVNULL, stdout=subprocess.DEVNULL, stderr=subprocess.DEVNULL, preexec_fn=preexec
+            args,
+            stdin=subprocess.DEVNULL,
+            stdout=subprocess.DEVNULL,
+            stderr=subprocess.DEVNULL,
+            preexec_fn=preexec,
+            # Its own session: a Ctrl-C or a group-wide SIGTERM meant for crashcast must not stop Redis
+            # before crashcast has shut down cleanly; crashcast stops it (and the kernel, should we die).
+            start_new_session=True,
         )
         self._url, self.owned = self._make_url(), True
         self._wait_ready()

@@ -138,8 +138,8 @@ def _nan_to_none(obj: Any) -> Any:
 
 def parse_id(stream_id: str) -> tuple[int, int]:
     """``"1700000000000-3"`` -> (1700000000000, 3); raises ValueError on anything else."""
-    ms, _, seq = stream_id.partition("-")
-    if not ms.isdigit() or (seq and not seq.isdigit()):
+    ms, sep, seq = stream_id.partition("-")
+    if not ms.isdigit() or (sep and not seq.isdigit()):
         raise ValueError(f"invalid stream id {stream_id!r}: expected '<milliseconds>-<sequence>', e.g. '0-0'")
     return int(ms), int(seq or 0)
 
@@ -147,17 +147,20 @@ def parse_id(stream_id: str) -> tuple[int, int]:
 def since_to_id(since: str | float) -> str:
     """A resume point: a stream id, or unix seconds (alerts stored at or after that time)."""
     if isinstance(since, float | int):
+        if not math.isfinite(since):
+            raise ValueError(f"invalid 'since' {since!r}: expected finite unix seconds or a stream id")
         return f"{max(0, int(since * 1000) - 1)}-{2**63 - 1}" if since > 0 else "0-0"
     text = str(since).strip()
     if "-" in text or text == "0":
         parse_id(text)
         return text if "-" in text else "0-0"
     try:
-        return since_to_id(float(text))
+        value = float(text)
     except ValueError:
-        raise ValueError(
-            f"invalid 'since' {since!r}: expected a stream id like '1700000000000-0' or unix seconds"
-        ) from None
+        value = math.nan
+    if not math.isfinite(value):
+        raise ValueError(f"invalid 'since' {since!r}: expected a stream id like '1700000000000-0' or unix seconds")
+    return since_to_id(value)
 
 
 def _entries(raw: Any) -> list[tuple[str, dict[str, bytes]]]:

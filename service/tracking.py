@@ -52,7 +52,7 @@ class TrackerConfig:
     coast_buffer_growth: float = 0.15  # extra buffer of a track's box per frame it has coasted (max +1)
     low_match_iou: float = 0.4  # second pass is stricter: a low-score box must overlap well
     min_hits: int = 3  # hits before a track is confirmed (reported)
-    max_age: int = 15  # a confirmed track is dropped when it has missed more than this many frames
+    max_age: int = 30  # a confirmed track is dropped after missing more than this many frames (Deep-SORT, ByteTrack)
     max_age_tentative: int = 1  # same for an unconfirmed track
     report_coasting: int = 0  # also report confirmed tracks coasting for at most this many frames
     appearance_weight: float = 0.0  # weight of the colour-histogram distance in the cost (0: off)

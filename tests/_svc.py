@@ -10,19 +10,20 @@ from dataclasses import dataclass, field
 from http.server import BaseHTTPRequestHandler, ThreadingHTTPServer
 from typing import Any
 
+import httpx
 import redis
 
 from service.settings import Settings
 
 
 def wait_until(pred: Callable[[], Any], timeout_s: float = 10.0, what: str = "condition", step: float = 0.02) -> Any:
-    """Poll ``pred`` until it returns something truthy (Redis errors count as not yet)."""
+    """Poll ``pred`` until it returns something truthy (connection errors count as not yet)."""
     deadline = time.monotonic() + timeout_s
     last: Any = None
     while time.monotonic() < deadline:
         try:
             last = pred()
-        except (redis.ConnectionError, ConnectionError, OSError):
+        except (redis.ConnectionError, ConnectionError, OSError, httpx.TransportError):
             last = None
         if last:
             return last

@@ -5,13 +5,15 @@ from __future__ import annotations
 import base64
 import json
 from collections.abc import Callable, Iterator
+from pathlib import Path
 from typing import Any
 
 import cv2
 import httpx
 import numpy as np
 import pytest
-from _svc import ApiServer
+import redis
+from _svc import ApiServer, wait_until
 
 from service.calibration import Calibration
 from service.geometry import road_to_image
@@ -480,3 +482,49 @@ def test_openapi_documents_the_contract(client: httpx.Client) -> None:
         assert p in paths, p
     assert set(paths["/api/v1/cameras/{cam_id}"]) == {"put", "get", "delete"}
     assert set(paths["/api/v1/webhooks"]) == {"post", "get"}
+
+
+# ---------------------------------------------------------------- the command
+
+
+def test_crashcast_api_command_with_embedded_redis(tmp_path: Path) -> None:
+    """``crashcast api --data-dir`` starts its own Redis there, and stops it (data saved) on SIGTERM."""
+    import os
+    import signal
+    import subprocess
+    import sys
+
+    from service.redis_server import EmbeddedRedis, free_port
+
+    data = tmp_path / "data"
+    env = {k: v for k, v in os.environ.items() if not k.startswith("CRASHCAST_")}
+
+    def serve() -> tuple[subprocess.Popen[bytes], str]:
+        port = free_port()
+        proc = subprocess.Popen(
+            [sys.executable, "-m", "crashcast", "api", "--port", str(port), "--data-dir", str(data)],
+            env=env, stdout=subprocess.DEVNULL, stderr=subprocess.PIPE,
+        )  # fmt: skip
+        base = f"http://127.0.0.1:{port}/api/v1"
+        wait_until(lambda: httpx.get(base + "/readyz", timeout=1).status_code == 200, 30, "crashcast api")
+        return proc, base
+
+    proc, base = serve()
+    try:
+        assert httpx.put(base + "/cameras/c1", json=CAMERA).status_code == 201
+        redis_url = json.loads((data / "redis.json").read_text())["url"]
+    finally:
+        proc.send_signal(signal.SIGTERM)
+        assert proc.wait(20) in (0, 128 + signal.SIGTERM), proc.stderr.read().decode()[-2000:]
+    assert not (data / "redis.json").exists() and (data / "dump.rdb").exists()
+    with pytest.raises(redis.ConnectionError):
+        redis.Redis.from_url(redis_url, socket_connect_timeout=0.5).ping()  # its Redis is gone too
+    # The data stayed in the folder (restarting the command itself is slow; the server is what matters).
+    with EmbeddedRedis(data) as srv:
+        assert Store(redis.Redis.from_url(srv.url)).get_camera("c1")[0].name == "Gate 4"
+
+
+def test_dashboard_is_served(client: httpx.Client, api: ApiServer) -> None:
+    r = httpx.get(api.base_url + "/", follow_redirects=True)
+    assert r.status_code == 200 and r.headers["content-type"].startswith("text/html")
+    assert str(r.url).endswith("/dashboard/")

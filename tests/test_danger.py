@@ -207,7 +207,13 @@ def test_sharp_footprints_overlap_gives_certain_danger_on_the_overlap_only():
     assert set(np.unique(g.danger)) <= {0.0, 1.0}
     [pred] = res.predictions
     assert pred.pair == (1, 2) and pred.horizon_s == 1.0 and pred.danger == 1.0
-    assert 13 < pred.location[0] < 14
+    # the mean footprints first touch when 4 + 10 t = 10 + 3 t (t = 6/7 s), found on a 1/48 s grid;
+    # the location is then midway between the centres
+    t_c = 6 / 7
+    assert t_c <= pred.contact_s <= t_c + 1 / 48
+    tc = pred.contact_s
+    assert pred.location[0] == pytest.approx(((2 + 10 * tc) + (12 + 3 * tc)) / 2)
+    assert pred.location[1] == pytest.approx(1.0)
 
 
 def test_three_vehicles_on_one_cell_follow_the_formula():
@@ -270,7 +276,7 @@ def test_danger_map_predicts_a_rear_end_contact_ahead_of_time():
     [pred] = res.predictions
     assert pred.pair == (1, 2)
     assert pred.horizon_s == 1.0  # the first horizon after the contact
-    assert list(res.horizons) == [0.12, 0.24, 0.5, 1.0]  # up to map_max_horizon_s
+    assert list(res.horizons) == [0.12, 0.24, 0.5, 1.0, 1.5]  # up to map_max_horizon_s
     assert res.peak[res.horizons <= 0.5].max() < 0.05  # nothing yet at 0.5 s
 
 

@@ -330,14 +330,22 @@ def test_dashboard_shows_cameras_vehicles_and_alerts_live_and_once(
                 assert cells[1] == c.cls and cells[2] == f"{c.speed_kmh:.0f}", cells
                 assert cells[3] == f"{c.x_m:.1f}" and cells[4] == f"{c.y_m:.1f}", cells
                 assert cells[5] == want_gap[c.id], (cells, want_gap)
-            assert await b.js("document.getElementById('bev').dataset.vehicles") == "3"
+            # The canvas is drawn on the next animation frame, a moment after the table.
+            await b.wait("document.getElementById('bev').dataset.vehicles === '3'", "3 vehicles on the road plane")
+            assert "closest gap" in await b.js("document.getElementById('bev').getAttribute('aria-label')")
             await b.wait("document.getElementById('frame').naturalWidth === 640", "the live frame (640 px wide)")
+            # The MJPEG stream (read with the key in a header) follows the worker's next frame.
+            assert await b.js("document.getElementById('frame').dataset.source") == "mjpeg"
+            store.put_frame_jpeg(CAM, cv2.imencode(".jpg", cv2.resize(frame, (320, 180)))[1].tobytes(), time.time())
+            await b.wait("document.getElementById('frame').naturalWidth === 320", "the next frame (320 px wide)")
+            store.put_frame_jpeg(CAM, cv2.imencode(".jpg", frame)[1].tobytes(), time.time())
             await b.wait("document.getElementById('danger').naturalWidth > 0", "the danger-map image")
 
             # The alert: camera name and location, and the crash banner.
             row1 = "document.querySelector('#alert-list li[data-alert-id=\"inc-1\"]')"
             await b.wait(row1, "the first alert")
-            assert await b.js(f"{row1}.dataset.streamId") == sid1
+            # Published before the page opened: read once over REST, then the socket resumes after it.
+            assert await b.js(f"{row1}.dataset.streamId") == sid1 and await b.js(f"{row1}.dataset.via") == "rest"
             text = await b.js(f"{row1}.innerText")
             for part in (CAM_NAME, "D1, towards Praha", "49.15502, 16.61777", "Crash predicted", "vehicles 7, 9"):
                 assert part in text, (part, text)

@@ -18,7 +18,7 @@ from service.detect.toyscene import render_toy_scene
 from service.types import Detection
 
 DATA = Path(__file__).resolve().parents[2] / "shared" / "data"
-W, H = 1280, 720
+W, H = 960, 540
 FPS = 25.0
 SCORED_FROM_S = 3.0  # after the 2 s warm-up and the first second of settling
 
@@ -63,67 +63,91 @@ def score_frame(sc: Score, dets: list[Detection], truth_boxes: np.ndarray, score
             sc.fp += 1
 
 
-def run_toy(detectors: dict[str, MotionDetector], step: int = 1, duration: float = 6.0) -> dict[str, Score]:
-    scores = {k: Score() for k in detectors}
+@dataclass
+class ToyRun:
+    score: Score
+    last_dets: list[Detection]
+    last_truths: list
+
+
+def run_toy(detectors: dict[str, tuple[MotionDetector, int]], duration: float = 5.0) -> dict[str, ToyRun]:
+    """Feed one rendering of the toy scene to several detectors, each every `step`-th frame."""
+    runs = {k: ToyRun(Score(), [], []) for k in detectors}
     for i, (frame, t, truths) in enumerate(render_toy_scene(W, H, duration_s=duration, fps=FPS, seed=3)):
-        if i % step:
-            continue
         tb = np.array([tr.box for tr in truths]).reshape(-1, 4)
         scored = np.array([tr.fully_visible for tr in truths], bool)
-        for name, det in detectors.items():
-            dets = det.detect(frame, t)
-            if t < SCORED_FROM_S:
-                scores[name].frames_with_dets_in_warmup += int(bool(dets) and t < det.warmup_s)
+        for name, (det, step) in detectors.items():
+            if i % step:
                 continue
-            score_frame(scores[name], dets, tb, scored)
-    return scores
+            dets = det.detect(frame, t)
+            runs[name].last_dets, runs[name].last_truths = dets, truths
+            if t < SCORED_FROM_S:
+                runs[name].score.frames_with_dets_in_warmup += int(bool(dets) and t < det.warmup_s)
+                continue
+            score_frame(runs[name].score, dets, tb, scored)
+    return runs
+
+
+def by_size(box: np.ndarray, area: float) -> str:
+    return "truck" if box[2] - box[0] > 150 else "car"
 
 
 @pytest.fixture(scope="module")
-def toy() -> dict[str, Score]:
+def toy() -> dict[str, ToyRun]:
     return run_toy(
         {
-            "default": MotionDetector(),
-            "refined": MotionDetector(refine=True),
-            "no_shadow_suppression": MotionDetector(detect_shadows=False),
+            "default": (MotionDetector(), 1),
+            "refined": (MotionDetector(refine=True), 1),
+            "no_shadow_suppression": (MotionDetector(detect_shadows=False), 1),
+            "half_rate": (MotionDetector(size_to_class=by_size), 2),  # every other frame: 12.5 fps
+            "knn": (MotionDetector(algorithm="knn"), 3),
         }
     )
 
 
-def test_recall_and_precision_on_the_toy_scene(toy: dict[str, Score]) -> None:
+def test_recall_and_precision_on_the_toy_scene(toy: dict[str, ToyRun]) -> None:
     for name in ("default", "refined"):
-        sc = toy[name]
-        assert sc.tp + sc.fn > 200, "the scene must hold enough fully visible vehicles to score"
+        sc = toy[name].score
+        assert sc.tp + sc.fn > 150, "the scene must hold enough fully visible vehicles to score"
         assert sc.recall >= 0.97, (name, sc.recall, sc.tp, sc.fn)
         assert sc.precision >= 0.97, (name, sc.precision, sc.fp)
 
 
-def test_boxes_exclude_shadows(toy: dict[str, Score]) -> None:
+def test_boxes_exclude_shadows(toy: dict[str, ToyRun]) -> None:
     """The shadow reaches a quarter of the vehicle's height below it: the box bottom must stay on the vehicle."""
     for name in ("default", "refined"):
-        err = np.array(toy[name].box_err)
+        err = np.array(toy[name].score.box_err)
         assert np.percentile(np.abs(err[:, 3]), 95) <= 3.0, name
-        assert np.percentile(np.abs(err), 90, axis=0).max() <= 4.0, name  # all four sides, work scale 2
+    err = np.array(toy["default"].score.box_err)
+    assert np.percentile(np.abs(err), 90, axis=0).max() <= 4.0  # all four sides (work scale 1.5)
     # the same model keeping MOG2's shadow label as foreground: boxes grow into the shadow
-    err = np.array(toy["no_shadow_suppression"].box_err)
+    err = np.array(toy["no_shadow_suppression"].score.box_err)
     assert len(err) == 0 or np.median(err[:, 3]) > 8.0
 
 
-def test_no_detections_during_warm_up(toy: dict[str, Score]) -> None:
-    assert all(sc.frames_with_dets_in_warmup == 0 for sc in toy.values())
+def test_no_detections_during_warm_up(toy: dict[str, ToyRun]) -> None:
+    assert all(run.score.frames_with_dets_in_warmup == 0 for run in toy.values())
 
 
-def test_timestamps_not_frame_counts() -> None:
+def test_timestamps_not_frame_counts(toy: dict[str, ToyRun]) -> None:
     """Every other frame dropped (12.5 fps): learning follows the timestamps, detection is unchanged."""
-    sc = run_toy({"half": MotionDetector()}, step=2, duration=5.0)["half"]
-    assert sc.tp + sc.fn > 100 and sc.recall >= 0.97 and sc.precision >= 0.97
+    sc = toy["half_rate"].score
+    assert sc.tp + sc.fn > 70 and sc.recall >= 0.97 and sc.precision >= 0.97
 
 
-def test_contours_are_full_resolution_outlines() -> None:
-    det = MotionDetector(work_width=320)
-    dets, truths = [], []
-    for frame, t, truths in render_toy_scene(W, H, duration_s=3.0, fps=FPS, seed=4):  # noqa: B007 - the last frame
-        dets = det.detect(frame, t)
+def test_knn_backend_also_detects(toy: dict[str, ToyRun]) -> None:
+    sc = toy["knn"].score
+    assert sc.tp + sc.fn > 40 and sc.recall >= 0.9 and sc.precision >= 0.9
+
+
+def test_size_to_class_hook(toy: dict[str, ToyRun]) -> None:
+    dets = toy["half_rate"].last_dets
+    assert dets and all(d.cls == by_size(d.box, 0.0) for d in dets)
+    assert {by_size(d.box, 0.0) for d in dets} == {"car", "truck"} or len(dets) < 3
+
+
+def test_contours_are_full_resolution_outlines(toy: dict[str, ToyRun]) -> None:
+    dets, truths = toy["default"].last_dets, toy["default"].last_truths
     assert dets
     for d in dets:
         c = d.contour
@@ -131,13 +155,14 @@ def test_contours_are_full_resolution_outlines() -> None:
         assert np.allclose([c[:, 0].min(), c[:, 1].min(), c[:, 0].max(), c[:, 1].max()], d.box)
         assert 0 <= d.box[0] < d.box[2] <= W and 0 <= d.box[1] < d.box[3] <= H
         assert 0.0 < d.score <= 1.0 and d.cls == "car"
-    # the contour encloses its vehicle: its filled area is close to its box's truth (boxes are hexagons)
-    best = {int(np.argmax(box_iou(d.box[None], np.array([tr.box for tr in truths]))[0])): d for d in dets}
-    for j, d in best.items():
-        tb = truths[j].box
+    # the outline encloses its vehicle: a hexagon filling most of the truth box, not much beyond it
+    tboxes = np.array([tr.box for tr in truths])
+    for d in dets:
+        j = int(np.argmax(box_iou(d.box[None], tboxes)[0]))
         if truths[j].fully_visible:
+            tb = tboxes[j]
             area = cv2.contourArea(d.contour.astype(np.float32))
-            assert 0.75 * (tb[2] - tb[0]) * (tb[3] - tb[1]) <= area <= 1.05 * (tb[2] - tb[0] + 4) * (tb[3] - tb[1] + 4)
+            assert 0.75 * (tb[2] - tb[0]) * (tb[3] - tb[1]) <= area <= (tb[2] - tb[0] + 4) * (tb[3] - tb[1] + 4)
 
 
 def test_sudden_lighting_change_reseeds_instead_of_one_huge_blob() -> None:
@@ -156,19 +181,10 @@ def test_sudden_lighting_change_reseeds_instead_of_one_huge_blob() -> None:
     assert np.mean(after) >= 1.0  # detecting again after the re-seeding
 
 
-def test_knn_backend_also_detects() -> None:
-    sc = run_toy({"knn": MotionDetector(algorithm="knn")}, step=2, duration=4.0)["knn"]
-    assert sc.recall >= 0.9 and sc.precision >= 0.9
-
-
-def test_size_to_class_hook_and_bad_input() -> None:
-    def by_size(box: np.ndarray, area: float) -> str:
-        return "truck" if box[2] - box[0] > 200 else "car"
-
-    det = MotionDetector(size_to_class=by_size)
-    for frame, t, _ in render_toy_scene(W, H, duration_s=3.0, fps=FPS, seed=3):
-        dets = det.detect(frame, t)
-    assert dets and all(d.cls == ("truck" if d.box[2] - d.box[0] > 200 else "car") for d in dets)
+def test_bad_hook_and_bad_input() -> None:
+    frame = next(iter(render_toy_scene(W, H, duration_s=0.1, fps=FPS, seed=3)))[0]
+    det = MotionDetector()
+    det.detect(frame, 0.0)
     bad = MotionDetector(size_to_class=lambda b, a: "tank", warmup_s=0.0)
     bad.detect(frame, 0.0)
     with pytest.raises(DetectorError, match="size_to_class returned 'tank'"):
@@ -177,7 +193,7 @@ def test_size_to_class_hook_and_bad_input() -> None:
             bad.detect(shifted, 0.04 * k)
     with pytest.raises(DetectorError, match=r"\(H, W, 3\) BGR uint8"):
         det.detect(frame.astype(np.float32), 10.0)
-    with pytest.raises(DetectorError, match="frame size changed from 1280x720 to 640x360"):
+    with pytest.raises(DetectorError, match="frame size changed from 960x540 to 640x360"):
         det.detect(np.zeros((360, 640, 3), np.uint8), 10.0)
 
 
@@ -198,7 +214,7 @@ def test_factory_and_options() -> None:
 def test_synthetic_world_scene(tmp_path: Path) -> None:
     """`service.synth`'s steady scene at 960x540: isolated, fully visible vehicles of a measurable size."""
     synth = pytest.importorskip("service.synth")
-    spec = synth.make_scene("steady", seed=5, duration=8, width=960, height=540)
+    spec = synth.make_scene("steady", seed=5, duration=7, width=960, height=540)
     result = synth.render_scene(spec, tmp_path, progress=False)
     truth = result.truth
     per_frame: dict[int, list] = {}
@@ -246,7 +262,7 @@ def test_real_video_smoke(video: Path) -> None:
     fps = cap.get(cv2.CAP_PROP_FPS) or 25.0
     det = MotionDetector()
     counts = []
-    for i in range(int(fps * 6)):
+    for i in range(int(fps * 4.5)):
         ok, frame = cap.read()
         if not ok:
             break
@@ -258,6 +274,6 @@ def test_real_video_smoke(video: Path) -> None:
                 assert 0 <= d.box[0] <= d.box[2] <= w and 0 <= d.box[1] <= d.box[3] <= h
                 assert (d.box[2] - d.box[0]) * (d.box[3] - d.box[1]) < 0.3 * w * h  # vehicles, not the scene
     cap.release()
-    assert len(counts) > 30
+    assert len(counts) > 25
     counts_a = np.array(counts)
     assert (counts_a > 0).mean() >= 0.8 and 0.8 <= counts_a.mean() <= 25, (video.name, counts_a.mean())

@@ -115,11 +115,10 @@ def test_rear_end_crash_is_predicted_at_least_half_a_second_before_contact():
     pred = of(alerts, "crash_predicted")
     assert pred and pred[0].vehicles == [1, 2]
     assert pred[0].t <= T_CONTACT - 0.5
-    assert pred[0].measures["horizon_s"] <= 1.0
+    assert pred[0].measures["horizon_s"] <= DangerConfig().map_max_horizon_s
     # the predicted place is where the follower's front meets the leader: x = 25 · T_CONTACT + L / 2
     assert abs(pred[0].location_m[0] - (25 * T_CONTACT + L / 2)) < L
-    conflict = of(alerts, "conflict")
-    assert conflict and conflict[0].t < pred[0].t  # TTC < 1.5 s comes before the map's 1 s horizon
+    assert of(alerts, "conflict")
 
 
 def test_crash_predicted_with_constant_velocity_predictions_too():

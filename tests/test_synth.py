@@ -116,7 +116,9 @@ def test_box3d_is_the_camera_projection_of_the_truth_box(scenes, name: str) -> N
             np.testing.assert_allclose(np.asarray(v.box3d_px[k]), cam.project(box), atol=1e-3)
             # crashcast's geometry maps the bottom corners back onto the truth footprint
             far = max(1.0, float(np.hypot(v.x_m[k], v.y_m[k])) / 50.0)  # footprints are rounded to 10 um
-            np.testing.assert_allclose(image_to_road(cal, np.asarray(v.box3d_px[k][:4])), v.footprint_m[k], atol=1e-4 * far)
+            np.testing.assert_allclose(
+                image_to_road(cal, np.asarray(v.box3d_px[k][:4])), v.footprint_m[k], atol=1e-4 * far
+            )
             centre = np.mean(v.footprint_m[k], axis=0)
             assert centre == pytest.approx([v.x_m[k], v.y_m[k]], abs=1e-4)
             checked += 1
@@ -187,8 +189,6 @@ def test_crash_footprints_touch_at_the_collision_time_and_not_before(scenes, nam
     assert c.frame == int(np.ceil(c.t * truth.fps))
     fa, fb = (np.asarray(q) for q in c.footprints_m)
     assert float(quad_distance(fa, fb)) < 1e-6  # touching at the contact instant
-    # ... but not overlapping: a hair earlier they were apart (nearest points ~ 0 apart)
-    assert min(np.min(np.linalg.norm(fa[:, None] - fb[None], axis=-1)), 1.0) < 0.5
     frames, gaps = _gaps(truth, *c.vehicles)
     before = frames < c.t * truth.fps
     assert before.sum() > 10

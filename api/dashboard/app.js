@@ -361,7 +361,7 @@
       try {
         const r = await api(path, { signal: this.abort.signal });
         if (!r.ok || !r.body) throw new Error(`stream: HTTP ${r.status}`);
-        await readMjpeg(r.body.getReader(), (jpeg) => this.alive(gen) && showFrame(jpeg));
+        await readMjpeg(r.body.getReader(), (jpeg) => this.alive(gen) && showFrame(jpeg, "mjpeg"));
         if (this.alive(gen)) this.later(() => this.frames(id, gen), 1000); // stream ended: reopen
       } catch (e) {
         if (!this.alive(gen) || e instanceof AuthError) return;
@@ -372,7 +372,7 @@
       if (!this.alive(gen)) return;
       try {
         const r = await api(`/cameras/${encodeURIComponent(id)}/frame.jpg`, { signal: this.abort.signal });
-        if (r.ok) showFrame(await r.blob());
+        if (r.ok) showFrame(await r.blob(), "poll");
         else if (r.status === 404) $("frame-msg").textContent = "No frame yet (no worker is publishing this camera)";
       } catch (e) {
         if (e instanceof AuthError) return;
@@ -504,8 +504,9 @@
     if (old) setTimeout(() => URL.revokeObjectURL(old), 1000);
   }
   let lastFrameAt = 0;
-  function showFrame(blob) {
+  function showFrame(blob, source) {
     lastFrameAt = Date.now();
+    $("frame").dataset.source = source;
     setBlobImage($("frame"), blob);
     $("frame-msg").textContent = `Annotated frame, received ${clockTime(lastFrameAt)}`;
   }
@@ -823,6 +824,9 @@
       list = list.slice(-MAX_ALERTS);
     }
     store.set(KEY.alerts, list.map((e) => ({ sid: e.sid, alert: e.alert, via: e.via })));
+    const live = new Set(list.map((e) => incidentKey(e.alert)));
+    for (const k of Object.keys(state.acked)) if (!live.has(k)) delete state.acked[k];
+    store.set(KEY.acked, state.acked);
     store.set(KEY.lastId, state.lastId);
   }
   // One row per incident: the latest update, with how many there were.
@@ -932,6 +936,10 @@
   function renderBanner(all) {
     const hot = all.filter((inc) => CRASH_TYPES.has(inc.maxType) && !isAcked(inc));
     const banner = $("banner");
+    // Re-render only on a change: the banner is an assertive live region, every render is read out.
+    const sig = hot.map((inc) => inc.latest.sid).join(",");
+    if (banner.dataset.sig === sig) return;
+    banner.dataset.sig = sig;
     banner.hidden = hot.length === 0;
     document.body.classList.toggle("alarm", hot.length > 0);
     document.title = hot.length ? `(${hot.length}) CRASH · crashcast` : "crashcast · control room";
@@ -1027,6 +1035,10 @@
         if (alert && addAlert(msg.stream_id, alert, "ws")) {
           persistAlerts();
           renderAlerts();
+          if (!CRASH_TYPES.has(alert.type)) {
+            // Crashes are announced by the banner (role=alert); the rest politely, once.
+            $("announce").textContent = `${TYPE_LABEL[alert.type] || alert.type} at ${alert.camera_name || alert.camera}`;
+          }
         }
       };
       ws.onclose = (ev) => {

@@ -65,6 +65,7 @@ class MotionDetector:
         relearn_fraction: float = 0.5,
         size_to_class: SizeToClass | None = None,
         default_class: str = "car",
+        min_solidity: float = 0.0,
     ) -> None:
         if algorithm not in ("mog2", "knn"):
             raise DetectorError(f"motion algorithm must be 'mog2' or 'knn', got {algorithm!r}")
@@ -92,6 +93,7 @@ class MotionDetector:
         self.relearn_fraction = float(relearn_fraction)
         self.size_to_class = size_to_class
         self.default_class = default_class
+        self.min_solidity = float(min_solidity)
         self.reset()
 
     def reset(self) -> None:
@@ -137,8 +139,11 @@ class MotionDetector:
             stack = np.stack([self._samples[int(i)] for i in pick])
             seed = np.median(stack, axis=0).astype(np.uint8) if len(stack) > 2 else stack[-1]
             self._set_noise(stack)
-            for _ in range(1 if self.algorithm == "mog2" else 8):  # KNN keeps samples: give it several
+            if self.algorithm == "mog2":
                 self._sub.apply(seed, learningRate=1.0)
+            else:  # KNN keeps a sample set (learning rate 1 leaves it empty): fill it with the seed, automatically
+                for _ in range(20):
+                    self._sub.apply(seed, learningRate=-1)
             self._samples = []
         return False
 
@@ -210,7 +215,8 @@ class MotionDetector:
         for c in contours:
             det = self._refined(frame, small.shape, c, sx, sy) if self.refine and self._bg is not None else None
             out.append(det if det is not None else self._coarse(c, sx, sy))
-        return out
+        # a vehicle is a compact blob; flicker of edges and foliage makes ragged, hollow ones
+        return [d for d in out if d.score >= self.min_solidity]
 
     # -- helpers ----------------------------------------------------------------------------------------
 

@@ -70,7 +70,9 @@ class SynthCamera:
         if not self.height_m > 0:
             raise CameraError(f"height_m must be positive (metres above the road), got {self.height_m}")
         if not 0.5 <= self.pitch_deg <= 85:
-            raise CameraError(f"pitch_deg must be in [0.5, 85] degrees (looking down at the road), got {self.pitch_deg}")
+            raise CameraError(
+                f"pitch_deg must be in [0.5, 85] degrees (looking down at the road), got {self.pitch_deg}"
+            )
         if not 5 <= self.fov_deg <= 150:
             raise CameraError(f"fov_deg must be in [5, 150] degrees (horizontal field of view), got {self.fov_deg}")
         if not -60 <= self.roll_deg <= 60:

@@ -49,7 +49,7 @@ class Agent:
     v_des: float
     mode: str = "idm"  # idm | cruise | brake | stopping | stopped | crashed
     scripted: bool = False
-    idm_T: float = 1.3
+    idm_headway: float = 1.3
     idm_a: float = 1.4
     idm_b: float = 2.2
     idm_s0: float = 2.5
@@ -117,7 +117,7 @@ class TrafficSpec:
     lane_speed_step_kmh: float = 7.0  # faster towards the median
     headway_s: float = 1.4
     lane_change_rate: float = 0.02  # discretionary changes per vehicle per second
-    idm_T: float = 1.3  # desired time headway of the car-following model
+    idm_headway: float = 1.3  # desired time headway of the car-following model
     speed_change_every_s: float = 8.0
     truck_share: float | None = None
 
@@ -207,7 +207,7 @@ class World:
                 if res is not None:
                     v_des = max(v_des, res[1])
                 gap = v_des * max(tr.headway_s, self.rng.exponential(3600.0 / tr.flow_per_lane)) + body.length
-                a = Agent(self.new_id(), body, d, lane.id, pos, lane.centre_y, v_des, v_des, idm_T=tr.idm_T)
+                a = Agent(self.new_id(), body, d, lane.id, pos, lane.centre_y, v_des, v_des, idm_headway=tr.idm_headway)
                 a.next_speed_change_t = self.rng.uniform(0, tr.speed_change_every_s)
                 a.next_decision_t = self.rng.uniform(0, 1.0)
                 if self._clear_of_scripted(a):
@@ -218,15 +218,14 @@ class World:
     def _clear_of_scripted(self, a: Agent) -> bool:
         """A pre-filled vehicle may share a lane with scripted ones only well ahead of them."""
         scripted = [s for _, s in self.pending] + [s for s in self.agents if s.scripted]
-        for s in scripted:
-            if s.lane == a.lane and a.direction * (a.X - s.X) < 40.0:
-                return False
-        return True
+        return all(not (s.lane == a.lane and a.direction * (a.X - s.X) < 40.0) for s in scripted)
 
     def spawn(self) -> None:
         still = []
         for at_t, a in self.pending:
-            if at_t <= self.t + 1e-9 and (a.scripted or self._lane_gap_ahead(self.lanes[a.lane], a.X, a.body.length)[0] > 5.0):
+            if at_t <= self.t + 1e-9 and (
+                a.scripted or self._lane_gap_ahead(self.lanes[a.lane], a.X, a.body.length)[0] > 5.0
+            ):
                 self.agents.append(a)
             else:
                 still.append((at_t, a))
@@ -239,9 +238,8 @@ class World:
                 continue
             res = self.reserved.get(lane.id)
             # A reserved lane gets no new traffic just before its scripted vehicles arrive.
-            if res is not None and any(s.lane == lane.id for _, s in self.pending):
-                if any(at - self.t < 6.0 for at, s in self.pending if s.lane == lane.id):
-                    continue
+            if res is not None and any(at - self.t < 6.0 for at, s in self.pending if s.lane == lane.id):
+                continue
             x0 = self.range.spawn_x(lane.direction)
             body = self._body()
             v_des = self.lane_v_des(lane, body)
@@ -254,7 +252,9 @@ class World:
                 self.next_spawn[lane.id] = self.t + 0.2
                 continue
             v0 = min(v_des, lead_v + max(0.0, (lead_gap - need) / 4.0)) if lead_v < v_des else v_des
-            a = Agent(self.new_id(), body, lane.direction, lane.id, x0, lane.centre_y, v0, v_des, idm_T=tr.idm_T)
+            a = Agent(
+                self.new_id(), body, lane.direction, lane.id, x0, lane.centre_y, v0, v_des, idm_headway=tr.idm_headway
+            )
             a.next_speed_change_t = self.t + self.rng.uniform(0, tr.speed_change_every_s)
             a.next_decision_t = self.t + self.rng.uniform(0, 1.0)
             self.agents.append(a)
@@ -295,7 +295,9 @@ class World:
             gap, lead = self._leader_of(a)
             lane = self.lanes[a.lane]
             same = [ln for ln in self.lanes if ln.direction == a.direction]
-            blocked = lead is not None and gap < 80.0 and (lead.mode in ("stopped", "crashed", "stopping") or lead.v < 2.5)
+            blocked = (
+                lead is not None and gap < 80.0 and (lead.mode in ("stopped", "crashed", "stopping") or lead.v < 2.5)
+            )
             choices: list[Lane] = []
             if blocked:
                 choices = sorted(
@@ -422,7 +424,9 @@ class World:
                 gap = float(s[i])
                 v = a.v
                 if math.isfinite(gap):
-                    s_star = a.idm_s0 + max(0.0, v * a.idm_T + v * (v - vl[i]) / (2 * math.sqrt(a.idm_a * a.idm_b)))
+                    s_star = a.idm_s0 + max(
+                        0.0, v * a.idm_headway + v * (v - vl[i]) / (2 * math.sqrt(a.idm_a * a.idm_b))
+                    )
                     inter = (s_star / max(gap, 0.1)) ** 2
                 else:
                     inter = 0.0
@@ -435,10 +439,8 @@ class World:
                     acc = -min(a.brake_decel, (a.v - a.brake_target) / dt)
             elif a.mode == "stopping":
                 d = a.direction * (a.stop_x - a.X)
-                if d <= 1e-3 or a.v < 0.05:
-                    acc = -a.v / dt
-                else:
-                    acc = -(a.v * a.v) / (2 * d)
+                # the constant deceleration that ends exactly at the stop point
+                acc = -a.v / dt if d <= 1e-3 or a.v < 0.05 else -(a.v * a.v) / (2 * d)
             elif a.mode == "crashed":
                 acc = -a.crash_decel
             elif a.mode == "stopped":
@@ -467,6 +469,8 @@ class World:
                 a.vy = (y1 - y0) * dq / dur
                 if t1 - lt0 >= dur:
                     a.Y, a.vy, a.lane, a.lc = y1, 0.0, target, None
+            elif a.mode == "stopped":
+                a.vy, a.bounce = 0.0, None  # standing still: no more sideways drift either
             elif a.bounce is not None:
                 bt0, by0, bv0, tau = a.bounce
                 e = math.exp(-(t1 - bt0) / tau)
@@ -488,7 +492,8 @@ class World:
         L = np.array([a.body.length for a in act])
         W = np.array([a.body.width for a in act])
         i, j = np.triu_indices(len(act), 1)
-        near = (np.abs(X[i] - X[j]) < (L[i] + L[j]) / 2 + 1.0) & (np.abs(Y[i] - Y[j]) < (L[i] + L[j]) / 2 + 1.0)
+        r = 0.5 * np.hypot(L, W)  # bounding circles: only pairs whose circles meet can touch
+        near = np.hypot(X[i] - X[j], Y[i] - Y[j]) <= r[i] + r[j]
         i, j = i[near], j[near]
         if len(i) == 0:
             return []
@@ -569,8 +574,11 @@ class World:
             v.lc = None
             v.heading_fixed = True
             sign = 1.0 if v.Y >= other.Y else -1.0
-            v.bounce = (self.t, v.Y, sign * (0.5 if kind == "sideswipe" else 0.1), 0.5)
-            v.vy = v.bounce[2]
+            if kind == "sideswipe":  # pushed apart sideways, the push dying out in ~0.5 s
+                v.bounce = (self.t, v.Y, sign * 0.5, 0.5)
+                v.vy = v.bounce[2]
+            else:
+                v.bounce, v.vy = None, 0.0
 
     # -- running ---------------------------------------------------------------------
     def run(self, duration: float, fps: float, substeps: int, record) -> None:
@@ -593,10 +601,7 @@ def _contact_point(p: np.ndarray, q: np.ndarray) -> tuple[float, float]:
     """The vertex of either quadrangle nearest to the other one (world X, Y)."""
     dp = quad_distance(np.repeat(q[None], 4, 0), _degenerate(p))
     dq = quad_distance(np.repeat(p[None], 4, 0), _degenerate(q))
-    if dp.min() <= dq.min():
-        v = p[int(np.argmin(dp))]
-    else:
-        v = q[int(np.argmin(dq))]
+    v = p[int(np.argmin(dp))] if dp.min() <= dq.min() else q[int(np.argmin(dq))]
     return float(v[0]), float(v[1])
 
 

@@ -94,6 +94,8 @@ class FrameRenderer:
         self.sun = spec.lighting.sun
         self.night = spec.lighting.night
         self.glow = _glow_sprite()
+        self._Rt, self._t = self.cam.R.T.copy(), self.cam.t.copy()
+        self._f, self._pp = self.cam.focal, np.array(self.cam.pp)
         self.haze_col = np.array([24, 16, 12.0]) if self.night else np.array([200, 190, 180.0])
         rng = np.random.default_rng(spec.seed + 424242)
         # A bank of sensor-noise frames (positive and negative parts), cycled.
@@ -143,12 +145,12 @@ class FrameRenderer:
         return out
 
     def _poly_px(self, world_pts: np.ndarray) -> np.ndarray | None:
-        pc = clip_near(self.cam.to_camera(world_pts))
-        if len(pc) < 3:
-            return None
-        px = self.cam.project_camera(pc)
-        if not np.all(np.isfinite(px)):
-            return None
+        pc = world_pts @ self._Rt + self._t
+        if pc[:, 2].min() < NEAR:
+            pc = clip_near(pc)
+            if len(pc) < 3:
+                return None
+        px = pc[:, :2] * (self._f / pc[:, 2:3]) + self._pp
         # keep coordinates in a range cv2 accepts after the sub-pixel shift
         px = np.clip(px, -4 * self.w, 5 * self.w)
         return np.round(px * SCALE).astype(np.int32)
@@ -229,7 +231,12 @@ class FrameRenderer:
                 a0, a1, z0, z1 = win
                 e = q1 - q0
                 pts = np.array(
-                    [q0 + a0 * e + z0 * H * up, q0 + a1 * e + z0 * H * up, q0 + a1 * e + z1 * H * up, q0 + a0 * e + z1 * H * up]
+                    [
+                        q0 + a0 * e + z0 * H * up,
+                        q0 + a1 * e + z0 * H * up,
+                        q0 + a1 * e + z1 * H * up,
+                        q0 + a0 * e + z1 * H * up,
+                    ]
                 )
                 gc = self._shade(glass, n, haze)
                 if not self.night:
@@ -268,7 +275,13 @@ class FrameRenderer:
         colour = col if self.night else tuple(0.6 * c for c in col)
         if -50 < uv[0] < self.w + 50 and -50 < uv[1] < self.h + 50:
             cv2.circle(
-                img, (int(round(uv[0] * SCALE)), int(round(uv[1] * SCALE))), int(r * SCALE), colour, -1, cv2.LINE_AA, SHIFT
+                img,
+                (int(round(uv[0] * SCALE)), int(round(uv[1] * SCALE))),
+                int(r * SCALE),
+                colour,
+                -1,
+                cv2.LINE_AA,
+                SHIFT,
             )
         if not self.night:
             return
@@ -327,10 +340,22 @@ class FrameRenderer:
                 cv2.fillConvexPoly(own, polys[j] - off, 0, cv2.LINE_8, SHIFT)
             n_vis = int(cv2.countNonZero(own))
             inside = bool(bx0 >= 0 and by0 >= 0 and bx1 <= self.w - 1 and by1 <= self.h - 1)
-            box = [float(max(bx0, 0.0)), float(max(by0, 0.0)), float(min(bx1, self.w - 1.0)), float(min(by1, self.h - 1.0))]
+            box = [
+                float(max(bx0, 0.0)),
+                float(max(by0, 0.0)),
+                float(min(bx1, self.w - 1.0)),
+                float(min(by1, self.h - 1.0)),
+            ]
             frac = n_vis / n_own if inside else n_vis / max(v.area, float(n_own))
             out.append(
-                (v, {"image_box": box, "visible_frac": float(min(frac, 1.0)), "fully_visible": inside and n_vis == n_own})
+                (
+                    v,
+                    {
+                        "image_box": box,
+                        "visible_frac": float(min(frac, 1.0)),
+                        "fully_visible": inside and n_vis == n_own,
+                    },
+                )
             )
         return out
 
@@ -488,7 +513,9 @@ def render_scene(spec: SceneSpec, out_dir: str | Path, progress: bool = True, wr
     for a in _all_agents(world):
         if a.t_stop is not None and a.id not in seen and a.t_stop <= spec.duration and a.stop_reason:
             seen.add(a.id)
-            stopped.append(StoppedTruth(id=a.id, t_stop=round(a.t_stop, 6), location_m=road_pt((a.X, a.Y)), reason=a.stop_reason))
+            stopped.append(
+                StoppedTruth(id=a.id, t_stop=round(a.t_stop, 6), location_m=road_pt((a.X, a.Y)), reason=a.stop_reason)
+            )
     lanes = [
         LaneTruth(
             id=ln.id,

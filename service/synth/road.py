@@ -135,9 +135,7 @@ def render_background(cam: SynthCamera, road: RoadSpec, light: Lighting, seed: i
     for r0 in range(0, h * ss, rows_per_chunk):
         r1 = min(h * ss, r0 + rows_per_chunk)
         b = (((np.arange(r0, r1) + 0.5) / ss - 0.5 - cam.pp[1]) / f).astype(np.float32)
-        d = [
-            (cam.R[0, k] * a[None, :] + cam.R[1, k] * b[:, None] + cam.R[2, k]).astype(np.float32) for k in range(3)
-        ]
+        d = [(cam.R[0, k] * a[None, :] + cam.R[1, k] * b[:, None] + cam.R[2, k]).astype(np.float32) for k in range(3)]
         out[r0:r1] = _shade(cam, road, light, d, tex_fine, tex_coarse)
     if ss > 1:
         out = cv2.resize(out, (w, h), interpolation=cv2.INTER_AREA)
@@ -171,8 +169,8 @@ def _shade(
     nf = _sample(tex_fine, X, Y, 0.05) * np.exp(-dist / 25.0)
     nc = _sample(tex_coarse, X, Y, 1.0) * np.exp(-dist / 250.0)
 
-    on_carriage = (Y >= road.y_min - 0.1) & (Y <= road.y_max + 0.1)
-    paved = (Y >= road.y_min - road.shoulder_m) & (Y <= road.y_max + road.shoulder_m)
+    on_carriage = (road.y_min - 0.1 <= Y) & (road.y_max + 0.1 >= Y)
+    paved = (road.y_min - road.shoulder_m <= Y) & (road.y_max + road.shoulder_m >= Y)
     asphalt = np.array([92, 94, 97], np.float32)
     shoulder = np.array([108, 110, 112], np.float32)
     grass = np.array([52, 112, 78], np.float32)

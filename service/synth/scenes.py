@@ -88,7 +88,7 @@ def make_scene(
     lighting = Lighting()
     extra: dict = {}
     if name == "following":
-        traffic = TrafficSpec(flow_per_lane=1500, headway_s=0.6, idm_T=0.65, speed_kmh=88, lane_change_rate=0.01)
+        traffic = TrafficSpec(flow_per_lane=1500, headway_s=0.6, idm_headway=0.65, speed_kmh=88, lane_change_rate=0.01)
     elif name == "rear_end":
         traffic = TrafficSpec(flow_per_lane=800)
         extra = {"event_heading": "going"}

@@ -100,5 +100,7 @@ def render_suite(
                 "render_s": round(r.seconds, 2),
             }
         )
-    (out / "suite.json").write_text(json.dumps({"scenes": rows, "total_s": round(time.perf_counter() - t0, 2)}, indent=1))
+    (out / "suite.json").write_text(
+        json.dumps({"scenes": rows, "total_s": round(time.perf_counter() - t0, 2)}, indent=1)
+    )
     return rows

@@ -57,8 +57,10 @@ class VehicleBody:
     @property
     def mass(self) -> float:
         """Rough mass in kg (for the momentum exchange of a crash)."""
-        return {"car": 1400.0, "van": 2300.0, "truck": 11000.0}[self.kind] * self.length / np.mean(
-            SIZE_RANGES[self.kind][0]
+        return (
+            {"car": 1400.0, "van": 2300.0, "truck": 11000.0}[self.kind]
+            * self.length
+            / np.mean(SIZE_RANGES[self.kind][0])
         )
 
 
