@@ -3,7 +3,8 @@
     python bench/danger.py [--frames 300] [--counts 10 30 100]
 
 Scenes: six lanes (two directions) over a 250 m view, the vehicles spread evenly along them with
-jitter, speeds falling with density (free flow at 10 vehicles, dense at 100), every vehicle with
+jitter, speeds falling with density (free flow at 10 vehicles, dense at 100), two vehicles
+closing fast on their leaders (conflicts, crash predictions), every vehicle with
 six prediction horizons (0.12 ... 2 s) and a covariance growing with the horizon, as the
 kinematics filter hands them on.  Prints milliseconds per frame (median and 95th percentile).
 Target (issue 3): tracking + kinematics + danger under 5 ms at 30 vehicles, so danger < 2.5 ms.
@@ -12,16 +13,21 @@ Target (issue 3): tracking + kinematics + danger under 5 ms at 30 vehicles, so d
 from __future__ import annotations
 
 import argparse
+import sys
 import time
+from pathlib import Path
 
 import numpy as np
 
-from service.danger import DangerAnalyzer
-from service.danger_config import DangerConfig
-from service.danger_map import danger_map
-from service.events import EventEngine
-from service.gaps import pairwise_gaps
-from service.safety import PetTracker, VehicleBatch, box_footprint, pair_measures
+# bench/ holds scripts named like the project's packages (bench/service.py): import the project, not them.
+sys.path[:] = [p for p in sys.path if Path(p or ".").resolve() != Path(__file__).resolve().parent]
+
+from service.danger import DangerAnalyzer  # noqa: E402
+from service.danger_config import DangerConfig  # noqa: E402
+from service.danger_map import danger_map  # noqa: E402
+from service.events import EventEngine  # noqa: E402
+from service.gaps import pairwise_gaps  # noqa: E402
+from service.safety import PetTracker, VehicleBatch, box_footprint, pair_measures  # noqa: E402
 
 HORIZONS = np.array([0.12, 0.24, 0.5, 1.0, 1.5, 2.0])
 
@@ -35,9 +41,15 @@ class Scene:
         per_lane = np.bincount(lanes, minlength=6).max()
         spacing = 250.0 / per_lane
         slot = np.arange(n) // 6
-        self.x0 = slot * spacing + rng.uniform(-0.2, 0.2, n) * spacing
+        self.x0 = slot * spacing + rng.uniform(-0.1, 0.1, n) * spacing
         v_free = 30.0 if spacing > 60 else (25.0 if spacing > 30 else 12.0)
-        self.v = (v_free + rng.normal(0, 1.5, n)) * self.dir
+        # lanes flow at their own speed; vehicles vary a little about it (followers do not pass
+        # through their leaders within the run), and two pairs per scene close fast (a conflict).
+        v_lane = v_free + np.array([0.0, 2.0, 4.0, 0.0, 2.0, 4.0])[lanes]
+        self.v = (v_lane + rng.normal(0, 0.15, n)) * self.dir
+        if n >= 12:
+            self.v[6] += 8.0 * self.dir[6]
+            self.v[7] += 6.0 * self.dir[7]
         self.ids = np.arange(1, n + 1)
         self.length = rng.uniform(4.0, 5.0, n)
         self.rng = rng

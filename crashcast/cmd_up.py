@@ -93,6 +93,11 @@ def _serve(settings: Settings, cameras: dict[str, Any], host: str, port: int, da
         typer.echo(f"worker pid {worker.pid}; API on http://{host}:{port}/ (docs /api/v1/docs)")
         try:
             run_api(settings.model_copy(update={"redis_url": url}), host=host, port=port)
+        except SystemExit as stop:
+            # run_api turns SIGTERM into SystemExit(128 + 15) once uvicorn has shut down: for `up` that
+            # is the requested, clean shutdown (exit 0, as the worker), not a failure.
+            if stop.code != 128 + signal.SIGTERM:
+                raise
         finally:
             worker.send_signal(signal.SIGTERM)
             try:

@@ -90,6 +90,17 @@ class DangerConfig(BaseModel):
     update_period_s: Pos | None = Field(5.0, description="re-alert an open incident at least this often")
     hotspot_cell_m: Pos = Field(2.0, description="hot-spot grid cell size")
 
+    @classmethod
+    def for_camera(cls, thresholds: dict | None = None, speed_limit_kmh: float | None = None) -> DangerConfig:
+        """The config of a camera: its ``thresholds`` (CameraConfig.thresholds) over the defaults, and its limit.
+
+        A limit given in ``thresholds`` wins over the camera's ``speed_limit_kmh`` field.
+        """
+        data = dict(thresholds or {})
+        if speed_limit_kmh is not None:
+            data.setdefault("speed_limit_kmh", speed_limit_kmh)
+        return cls.model_validate(data)
+
     @model_validator(mode="after")
     def _consistent(self) -> DangerConfig:
         if self.crossing_min_deg <= self.rear_end_max_deg:

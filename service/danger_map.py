@@ -250,8 +250,12 @@ def danger_map(batch: VehicleBatch, cfg: DangerConfig | None = None, keep_grid: 
         lo_idx, (w, h) = canvas[g, :2], canvas[g, 2:]
         dmap = danger[start[g] : start[g] + w * h].reshape(h, w)
         sel = np.nonzero(group_all == g)[0]
-        labels, nlab = ndimage.label(dmap >= cfg.crash_danger)
-        for rr, cc in ndimage.maximum_position(dmap, labels, index=np.arange(1, nlab + 1)):
+        if len(sel) == 2:  # the usual case: the pair is known, its peak is the group's
+            peaks = [divmod(int(np.argmax(dmap)), int(w))]
+        else:  # several vehicles: every hot region gets its own pair
+            labels, nlab = ndimage.label(dmap >= cfg.crash_danger)
+            peaks = ndimage.maximum_position(dmap, labels, index=np.arange(1, nlab + 1))
+        for rr, cc in peaks:
             # Who is there: each member's occupancy at the peak cell (0 outside its window).
             lr = lo_idx[1] + rr - i0[sel, 1]
             lc = lo_idx[0] + cc - i0[sel, 0]
@@ -288,29 +292,39 @@ def _refine_contacts(batch: VehicleBatch, preds: list[CrashPrediction], steps: i
     The horizons are coarse (a crash found at 1.5 s may begin at 0.9 s, 20 m before the overlap
     seen at 1.5 s), so the mean trajectories are interpolated finely up to the horizon and the
     first touching step gives ``contact_s`` and the location (midway between the two centres).
+    All predictions at once: one gap computation over (predictions x steps) footprint pairs.
     """
     if not preds:
         return
     index = {int(v): k for k, v in enumerate(batch.ids.tolist())}
-    hz = np.concatenate([[0.0], batch.horizons])
-    for pr in preds:
-        i, j = index[pr.pair[0]], index[pr.pair[1]]
-        tau = np.linspace(0.0, pr.horizon_s, steps + 1)
-        means = []
-        for k in (i, j):
-            path = np.concatenate([batch.pos[k][None], batch.pred_mean[k]], axis=0)  # (H+1, 2)
-            means.append(np.stack([np.interp(tau, hz, path[:, 0]), np.interp(tau, hz, path[:, 1])], axis=1))
-        fa = batch.footprint[i][None] + (means[0] - batch.pos[i])[:, None, :]
-        fb = batch.footprint[j][None] + (means[1] - batch.pos[j])[:, None, :]
-        touch = np.nonzero(quad_distance(fa, fb) <= 0.0)[0]
-        if len(touch):
-            k = int(touch[0])
-            pr.contact_s = float(tau[k])
-            mid = 0.5 * (means[0][k] + means[1][k])
+    ij = np.array([(index[pr.pair[0]], index[pr.pair[1]]) for pr in preds])  # (P, 2)
+    hz = np.concatenate([[0.0], batch.horizons])  # (H+1,)
+    tau = np.linspace(0.0, 1.0, steps + 1)[None, :] * np.array([pr.horizon_s for pr in preds])[:, None]  # (P, S)
+    seg = np.clip(np.searchsorted(hz, tau, side="right") - 1, 0, len(hz) - 2)
+    frac = ((tau - hz[seg]) / (hz[seg + 1] - hz[seg]))[..., None]
+    shifts = []
+    for col in (0, 1):
+        k = ij[:, col]
+        path = np.concatenate([batch.pos[k][:, None, :], batch.pred_mean[k]], axis=1)  # (P, H+1, 2)
+        a = np.take_along_axis(path, seg[..., None], axis=1)
+        b = np.take_along_axis(path, seg[..., None] + 1, axis=1)
+        shifts.append(a + frac * (b - a) - batch.pos[k][:, None, :])  # (P, S, 2)
+    fa = batch.footprint[ij[:, 0]][:, None] + shifts[0][:, :, None, :]  # (P, S, 4, 2)
+    fb = batch.footprint[ij[:, 1]][:, None] + shifts[1][:, :, None, :]
+    touch = quad_distance(fa, fb) <= 0.0  # (P, S)
+    for p, pr in enumerate(preds):
+        hit = np.nonzero(touch[p])[0]
+        if len(hit):
+            k = int(hit[0])
+            ca = batch.pos[ij[p, 0]] + shifts[0][p, k]
+            cb = batch.pos[ij[p, 1]] + shifts[1][p, k]
+            pr.contact_s = float(tau[p, k])
+            mid = 0.5 * (ca + cb)
             pr.location = (float(mid[0]), float(mid[1]))
 
 
 def _merge_layers(layers: list[tuple[np.ndarray, np.ndarray]], cell: float) -> DangerGrid:
+    """One grid covering every canvas, each cell the highest danger over the horizons."""
     lo = np.min([lo for _, lo in layers], axis=0)
     hi = np.max([lo + np.array(d.shape[::-1]) for d, lo in layers], axis=0)
     out = np.zeros((int(hi[1] - lo[1]), int(hi[0] - lo[0])))

@@ -554,11 +554,12 @@ class EventEngine:
     def _close_following(self, out, frame, t, batch: VehicleBatch, pm, valid: np.ndarray) -> None:
         cfg = self.cfg
         lead = pm.leader
-        for i in np.nonzero(lead >= 0)[0].tolist():
+        has = np.nonzero(lead >= 0)[0]
+        hw_all = pm.headway[has, lead[has]]
+        close = has[valid[has] & valid[lead[has]] & (hw_all < cfg.headway_s)]
+        for i in close.tolist():
             j = int(lead[i])
             hw = pm.headway[i, j]
-            if not (valid[i] and valid[j] and hw < cfg.headway_s):
-                continue
             key = ("close_following", int(batch.ids[i]), int(batch.ids[j]))
             if self._timers.update(key, t) < cfg.close_following_sustain_s:
                 continue

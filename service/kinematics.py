@@ -80,6 +80,7 @@ class KinematicsConfig:
     init_speed_std_across: float = 5.0
     init_accel_std: float = 3.0  # prior on a new vehicle's acceleration, m/s^2 (CA model)
     gate_chi2: float = 16.0  # innovations beyond this Mahalanobis^2 are down-weighted; inf disables
+    jump_frames: int = 2  # this many gated innovations in a row: the position jumped, re-anchor (0: never)
     max_idle_s: float = 5.0  # vehicles not updated for longer than this are forgotten
 
     def __post_init__(self) -> None:
@@ -113,6 +114,8 @@ class KinematicsConfig:
             v = float(getattr(self, name))
             if not v > 0 or np.isnan(v):
                 raise ValueError(f"KinematicsConfig.{name} must be > 0, got {getattr(self, name)!r}")
+        if not isinstance(self.jump_frames, int) or self.jump_frames < 0:
+            raise ValueError(f"KinematicsConfig.jump_frames must be an integer >= 0, got {self.jump_frames!r}")
         if not 0.0 < self.imm_prior_maneuver < 1.0:
             raise ValueError(f"KinematicsConfig.imm_prior_maneuver must be in (0, 1), got {self.imm_prior_maneuver}")
 
@@ -262,7 +265,8 @@ def _kf_step(
 ) -> tuple[np.ndarray, np.ndarray, np.ndarray, np.ndarray, np.ndarray]:
     """Predict with F, Q then update with position z, for a batch.
 
-    Returns x, P, x_pred, P_pred and the log-likelihood of each measurement (N,).
+    Returns x, P, x_pred, P_pred, the log-likelihood of each measurement (N,) and its squared
+    Mahalanobis distance before any down-weighting (N,).
     """
     xp = np.einsum("nij,nj->ni", F, x)
     Pp = _sym(F @ P @ np.swapaxes(F, -1, -2) + Q)
@@ -270,6 +274,7 @@ def _kf_step(
     S = Pp[:, :2, :2] + R
     Si = _inv2(S)
     d2 = np.einsum("ni,nij,nj->n", y, Si, y)
+    d2_raw = d2
     if np.isfinite(gate_chi2):
         scale = np.maximum(1.0, d2 / gate_chi2)
         if np.any(scale > 1.0):
@@ -282,7 +287,7 @@ def _kf_step(
     Pn = _sym(Pp - K @ S @ np.swapaxes(K, -1, -2))
     det = S[:, 0, 0] * S[:, 1, 1] - S[:, 0, 1] * S[:, 1, 0]
     loglik = -0.5 * (d2 + np.log(det)) - np.log(2 * np.pi)
-    return xn, Pn, xp, Pp, loglik
+    return xn, Pn, xp, Pp, loglik, d2_raw
 
 
 def _smooth_noise_gains(delta_eff: np.ndarray, dt: np.ndarray) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
@@ -316,6 +321,7 @@ class RoadKinematics:
         self._n = np.zeros(cap, dtype=np.int64)
         self._dt = np.full(cap, c.delta_ref_dt)  # last step (smooth model's covariance needs it)
         self._emp = np.zeros((cap, 2, 2))  # smooth model: empirical measurement covariance
+        self._out = np.zeros(cap, dtype=np.int64)  # consecutive gated innovations (jump detection)
         self._imm = c.model == "imm"
         if self._imm:  # per-mode states (0: steady CV, 1: manoeuvre CA) and mode probabilities
             self._xm = np.zeros((cap, 2, 6))
@@ -378,9 +384,11 @@ class RoadKinematics:
                         self._imm_step(sr, dt[rest], xy_a[old][rest], R[old][rest])
                     else:
                         F, Q = _model_mats(dt[rest], self.config)
-                        xn, Pn, *_ = _kf_step(
-                            self._x[sr], self._P[sr], F, Q, xy_a[old][rest], R[old][rest], self.config.gate_chi2
-                        )
+                        zr, Rr = xy_a[old][rest], R[old][rest]
+                        xn, Pn, _, _, _, d2 = _kf_step(self._x[sr], self._P[sr], F, Q, zr, Rr, self.config.gate_chi2)
+                        jump = self._jumps(sr, d2)
+                        if np.any(jump):
+                            xn[jump], Pn[jump] = self._anchor(xn[jump], Pn[jump], zr[jump], Rr[jump])
                         self._x[sr], self._P[sr] = xn, Pn
             self._t[so] = t
             self._dt[so] = dt
@@ -542,6 +550,7 @@ class RoadKinematics:
         self._n = np.concatenate([self._n, np.zeros(pad, dtype=np.int64)])
         self._dt = np.concatenate([self._dt, np.full(pad, self.config.delta_ref_dt)])
         self._emp = np.concatenate([self._emp, np.zeros((pad, 2, 2))])
+        self._out = np.concatenate([self._out, np.zeros(pad, dtype=np.int64)])
         if self._imm:
             self._xm = np.concatenate([self._xm, np.zeros((pad, 2, 6))])
             self._Pm = np.concatenate([self._Pm, np.zeros((pad, 2, 6, 6))])
@@ -583,6 +592,34 @@ class RoadKinematics:
         self._n[slots] = 1
         self._dt[slots] = c.delta_ref_dt
         self._emp[slots] = R
+        self._out[slots] = 0
+
+    def _jumps(self, slots: np.ndarray, d2: np.ndarray) -> np.ndarray:
+        """Count gated innovations in a row; True where they reach ``jump_frames`` (a jump)."""
+        c = self.config
+        if c.jump_frames == 0 or not np.isfinite(c.gate_chi2):
+            return np.zeros(slots.size, dtype=bool)
+        cnt = np.where(d2 > c.gate_chi2, self._out[slots] + 1, 0)
+        jump = cnt >= c.jump_frames
+        self._out[slots] = np.where(jump, 0, cnt)
+        return jump
+
+    @staticmethod
+    def _anchor(x: np.ndarray, P: np.ndarray, z: np.ndarray, R: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+        """Re-anchor states (..., S) on the measured position after a jump, keeping the motion.
+
+        A persistent offset is no outlier: the measured point moved (a box that grew onto a
+        neighbour, a re-detected vehicle), and down-weighting it for ever would drag the velocity.
+        The position becomes the measurement (covariance R, no correlation with the rest);
+        velocity and acceleration keep their estimates.
+        """
+        x = x.copy()
+        P = P.copy()
+        x[..., :2] = z
+        P[..., :2, :] = 0.0
+        P[..., :, :2] = 0.0
+        P[..., :2, :2] = R
+        return x, P
 
     def _two_point_init(self, slots: np.ndarray, dt: np.ndarray, z: np.ndarray, R: np.ndarray) -> None:
         """Second observation of a Kalman-model vehicle: velocity from the two points.
@@ -628,12 +665,13 @@ class RoadKinematics:
         d = xm[:, :, None, :] - x0[:, None, :, :]  # (n, i, j, S)
         P0 = np.einsum("nij,nist->njst", w, Pm) + np.einsum("nijs,nijt->njst", w[..., None] * d, d)
         quiet, jerk = c.imm_densities()
-        xs, Ps, ll = [], [], []
+        xs, Ps, ll, d2s = [], [], [], []
         for j, (F, Q) in enumerate((_cv_in_ca(dt, quiet), _full_mats(dt, 3, jerk))):
-            xn, Pn, _, _, lj = _kf_step(x0[:, j], P0[:, j], F, Q, z, R, c.gate_chi2)
+            xn, Pn, _, _, lj, d2j = _kf_step(x0[:, j], P0[:, j], F, Q, z, R, c.gate_chi2)
             xs.append(xn)
             Ps.append(Pn)
             ll.append(lj)
+            d2s.append(d2j)
         L = np.stack(ll, 1)
         L = np.exp(L - L.max(axis=1, keepdims=True))
         mu_new = cbar * L
@@ -642,6 +680,9 @@ class RoadKinematics:
         mu_new /= mu_new.sum(axis=1, keepdims=True)
         X = np.stack(xs, 1)
         PP = np.stack(Ps, 1)
+        jump = self._jumps(slots, np.minimum(d2s[0], d2s[1]))  # a jump only if both modes reject it
+        if np.any(jump):
+            X[jump], PP[jump] = self._anchor(X[jump], PP[jump], z[jump, None, :], R[jump, None])
         x = np.einsum("nj,njs->ns", mu_new, X)
         dx = X - x[:, None, :]
         P = np.einsum("nj,njst->nst", mu_new, PP + dx[..., :, None] * dx[..., None, :])
@@ -774,6 +815,7 @@ def smooth_track(
     xps = np.zeros((T, S))
     Pps = np.zeros((T, S, S))
     Fs = np.zeros((T, S, S))
+    anchor = np.zeros(T, dtype=bool)  # a jump re-anchored step k: the smoother must not cross it
     one = np.array([0])
     for k in range(T):
         ms_k = None if meas_std is None else np.asarray(meas_std, dtype=float)[k : k + 1]
@@ -786,11 +828,19 @@ def smooth_track(
         R = kin._meas_cov(ms_k, 1)
         dt = np.array([t[k] - kin._t[s]])
         F, Q = _model_mats(dt, run_cfg)
-        xn, Pn, xp, Pp, _ = _kf_step(kin._x[s : s + 1], kin._P[s : s + 1], F, Q, xy[k : k + 1], R, run_cfg.gate_chi2)
+        xn, Pn, xp, Pp, _, d2 = _kf_step(
+            kin._x[s : s + 1], kin._P[s : s + 1], F, Q, xy[k : k + 1], R, run_cfg.gate_chi2
+        )
+        jump = kin._jumps(np.array([s]), d2)
+        if jump[0]:
+            xn, Pn = kin._anchor(xn, Pn, xy[k : k + 1], R)
+            anchor[k] = True
         kin._x[s], kin._P[s], kin._t[s] = xn[0], Pn[0], t[k]
         xs[k], Ps[k], xps[k], Pps[k], Fs[k] = xn[0], Pn[0], xp[0], Pp[0], F[0]
     if cfg.model != "smooth" and rts and T > 1:
         for k in range(T - 2, 0, -1):
+            if anchor[k + 1]:
+                continue  # k ends the segment before a jump: its filtered state is its smoothed one
             G = Ps[k] @ Fs[k + 1].T @ np.linalg.inv(Pps[k + 1])
             xs[k] = xs[k] + G @ (xs[k + 1] - xps[k + 1])
             Ps[k] = _sym(Ps[k] + G @ (Ps[k + 1] - Pps[k + 1]) @ G.T)

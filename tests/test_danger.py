@@ -312,3 +312,11 @@ def test_danger_config_refuses_unknown_names_and_inconsistent_angles():
         DangerConfig.model_validate({"ttc_sec": 2.0})
     with pytest.raises(ValueError, match="crossing_min_deg"):
         DangerConfig(rear_end_max_deg=60, crossing_min_deg=50)
+
+
+def test_camera_thresholds_override_the_defaults():
+    cfg = DangerConfig.for_camera({"ttc_s": 2.0}, speed_limit_kmh=80)
+    assert cfg.ttc_s == 2.0 and cfg.speed_limit_kmh == 80 and cfg.pet_s == DangerConfig().pet_s
+    assert DangerConfig.for_camera({"speed_limit_kmh": 60}, speed_limit_kmh=80).speed_limit_kmh == 60
+    with pytest.raises(ValueError, match="greater than 0"):
+        DangerConfig.for_camera({"ttc_s": -1})

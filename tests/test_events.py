@@ -399,7 +399,18 @@ def test_synthetic_crashes_are_predicted_half_a_second_ahead_and_detected(synth_
 def test_synthetic_steady_flow_raises_nothing(synth_truth):
     truth = synth_truth["steady"]
     assert not truth.collisions
-    assert replay_truth(truth, predict_acc=True) == []
+    alerts = replay_truth(truth, predict_acc=True)
+    # free flow: no crash, no conflict, no tailgating, nobody stopped; only true speeders (the world's
+    # drivers pick their own speeds about the limit) may be reported
+    assert [a for a in alerts if a.type != "speeding"] == []
+    cfg = DangerConfig()
+    for a in of(alerts, "speeding"):
+        v = truth.vehicle(a.vehicles[0])
+        k = v.index_of(a.frame)
+        assert v.speed_kmh[k] > truth.speed_limit_kmh + cfg.speeding_tolerance_kmh
+        # and it has been that fast for the sustain time
+        recent = [s for tt, s in zip(v.t, v.speed_kmh, strict=True) if a.t - cfg.speeding_sustain_s <= tt <= a.t]
+        assert min(recent) > truth.speed_limit_kmh + cfg.speeding_tolerance_kmh
 
 
 def test_time_must_not_go_back():

@@ -320,3 +320,27 @@ def test_road_noise_std_matches_propagated_pixel_noise() -> None:
     assert np.all(np.diff(std[np.argsort(d), 0]) > 0)  # farther from the camera: noisier along the road
     with pytest.raises(ValueError, match="pixel_std"):
         road_noise_std(cal, img, pixel_std=0.0)
+
+
+@pytest.mark.parametrize("model", ["cv", "ca", "imm"])
+def test_persistent_jump_is_re_anchored_not_dragged(model: str) -> None:
+    # The measured point steps 4 m forward for good (a box that grew onto a neighbour, a
+    # re-detection): after re-anchoring the speed stays right instead of being pulled for seconds.
+    t = np.arange(80) * 0.04
+    pos = np.stack([25 * t, np.full_like(t, 1.0)], -1)
+    pos[40:, 0] += 4.0
+    errs = {}
+    for jf in (2, 0):
+        kin = RoadKinematics(KinematicsConfig(model=model, jump_frames=jf))
+        e = []
+        for k in range(t.size):
+            st = kin.update([7], t[k], pos[k : k + 1])
+            if k >= 42:
+                e.append(abs(st.speed[0] - 25.0))
+        errs[jf] = float(np.max(e))
+    assert errs[2] < 1.0  # at most the two gated frames' pull
+    assert errs[2] < 0.25 * errs[0]
+    # Offline, the smoother does not smear the jump into the speeds on either side.
+    est = smooth_track(t, pos, KinematicsConfig(model=model))
+    ok = np.r_[np.arange(2, 38), np.arange(44, 78)]
+    assert np.max(np.abs(est.speed[ok] - 25.0)) < 1.0

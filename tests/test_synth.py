@@ -297,6 +297,10 @@ def test_cli_bad_arguments_get_clear_errors(tmp_path: Path, args: list[str], nee
 def test_make_scene_rejects_unknown_overrides() -> None:
     with pytest.raises(SceneError, match="override"):
         make_scene("steady", colour="red")
+    with pytest.raises(SceneError, match="event_heading"):
+        make_scene("rear_end", event_heading="sideways")
+    with pytest.raises(SceneError, match="event_time"):
+        make_scene("rear_end", event_time=1.5)
 
 
 # -- the evaluation suite -------------------------------------------------------------
@@ -326,3 +330,33 @@ def test_suite_scenes_build_with_their_events_in_time() -> None:
     for e in SUITE:
         world = build_world(e.spec(width=480, height=270))
         assert world.agents, e.name
+
+
+# -- the road grid overlay ------------------------------------------------------------
+def test_road_grid_is_drawn_on_the_road_plane() -> None:
+    from service.geometry import road_to_image
+    from service.overlay import draw_road_grid
+    from service.synth.camera import SynthCamera
+    from service.synth.road import default_road_offset
+
+    cam = SynthCamera(10.0, 15.0, 20.0, 0.0, 60.0, 640, 360)
+    cal = cam.calibration()
+    y0 = float(np.floor(cam.world_to_road(np.array([0.0, default_road_offset(cam)]))[1]))
+    extent = ((10.0, 40.0), (y0 - 5.0, y0 + 5.0))
+    black = np.zeros((360, 640, 3), np.uint8)
+    out = draw_road_grid(black, cal, step_m=1.0, major_m=5.0, extent=extent, labels=False)
+    assert black.max() == 0  # the input is not modified
+    # every grid crossing is painted where crashcast's projection puts it ...
+    crossings = np.array([[x, y] for x in range(12, 39, 3) for y in np.arange(y0 - 4, y0 + 5, 2.0)])
+    for u, v in np.round(road_to_image(cal, crossings)).astype(int):
+        if 0 <= u < 640 and 0 <= v < 360:
+            assert out[v, u].max() > 60
+    # ... cell centres near the camera stay dark, and nothing is drawn beyond the extent
+    centres = np.array([[x + 0.5, y + 0.5] for x in range(10, 16) for y in np.arange(y0 - 4, y0 + 4, 1.0)])
+    uv = np.round(road_to_image(cal, centres)).astype(int)
+    ok = (uv[:, 0] >= 0) & (uv[:, 0] < 640) & (uv[:, 1] >= 0) & (uv[:, 1] < 360)
+    assert ok.sum() > 10 and all(out[v, u].max() < 40 for u, v in uv[ok])
+    u, v = np.round(road_to_image(cal, np.array([[70.0, y0]]))[0]).astype(int)
+    assert out[max(v - 2, 0) : v + 3, max(u - 2, 0) : u + 3].max() == 0
+    with pytest.raises(ValueError, match="step_m"):
+        draw_road_grid(black, cal, step_m=0.0)

@@ -1,16 +1,24 @@
 """Background-subtraction vehicle detector for fixed cameras (the zero-weights default).
 
-Per frame: shrink to `work_width`, run OpenCV's MOG2 (or KNN) with shadow detection, drop the shadow
-label (127), clean the mask with an opening (noise) and a closing (holes, windows, split bodies), and take
-each external contour as one vehicle.  Optionally each blob's outline is refined at full resolution inside
-its box: the full-resolution frame is compared with the model's background image (upsampled) and
-shadow-coloured pixels (darker than the background by a similar ratio in every channel) are dropped,
-which recovers the outline's sub-`scale` detail the 3D-box builder's tangent lines need.
+Per frame: shrink to `work_width` (640 px by default), run OpenCV's MOG2 (or KNN) with shadow detection,
+drop the shadow label (127), clean the mask with an opening (noise) and a small closing (holes, windows),
+and take each external contour as one vehicle; ragged, hollow blobs (solidity under `min_solidity`: edge
+flicker of a shaking camera, foliage) are dropped.  Contours are scaled back to full resolution.
 
-The learning rate is set from the timestamps (a time constant in seconds, not a frame count), so dropped
-frames or another frame rate change nothing; during the warm-up it follows a running mean, seeding the
-background from the first frames, and no detections are returned.  A sudden global lighting change (most
-of the frame foreground at once) re-seeds the model instead of reporting one huge blob.
+Optionally (`refine=True`) each outline is redrawn at full resolution inside its box: the frame is compared
+with the model's background image (upsampled) and shadow-coloured pixels (darker than the background by a
+similar ratio in every channel) are dropped.  It helps on hard-edged renderings but on the synthetic world's
+anti-aliased, compressed video it widens boxes by about a pixel (the soft edge passes the threshold), so it
+is off by default; see bench/detectors.py for both.
+
+Warm-up: the first `warmup_s` seconds are collected and the background is seeded with their per-pixel
+median (no detections meanwhile), and the sensor noise is measured from them to set MOG2's variances.
+Then the learning rate follows the timestamps, not frame counts (dropped frames change nothing): an object
+that stands still for `absorb_s` seconds becomes background, slow lighting changes are followed at that
+pace, and for `settle_s` seconds after the seeding the absorption is faster so that ghosts of vehicles the
+seed caught fade quickly.  A sudden global lighting change (most of the frame foreground at once) re-seeds
+the model instead of reporting one huge blob.  Vehicles touching in the image merge into one blob; that is
+the method's known limit (the tracker and the filters live with it).
 """
 
 from __future__ import annotations
@@ -43,7 +51,14 @@ def _shrink(frame: np.ndarray, ww: int, wh: int) -> np.ndarray:
 
 
 class MotionDetector:
-    """Moving-blob detector.  All sizes are in full-resolution pixels unless named ``*_work``."""
+    """Moving-blob detector.  Sizes are full-resolution pixels except the morphology kernels (work pixels).
+
+    Main knobs: `work_width` (resolution the model runs at: cost vs. outline detail), `var_threshold`
+    (MOG2's squared Mahalanobis distance for foreground), `absorb_s` (how long a stopped object stays
+    foreground), `warmup_s`, `min_area` (None: max(80, 2.5e-4 x frame area)), `min_solidity`, `refine`,
+    `size_to_class(box, area_px) -> class` (without calibration a blob's size says little, so every blob is
+    `default_class` unless a hook is given).
+    """
 
     def __init__(
         self,
@@ -65,14 +80,16 @@ class MotionDetector:
         relearn_fraction: float = 0.5,
         size_to_class: SizeToClass | None = None,
         default_class: str = "car",
-        min_solidity: float = 0.0,
+        min_solidity: float = 0.6,
     ) -> None:
         if algorithm not in ("mog2", "knn"):
             raise DetectorError(f"motion algorithm must be 'mog2' or 'knn', got {algorithm!r}")
         if work_width < 64:
             raise DetectorError(f"work_width must be at least 64 pixels, got {work_width}")
         if absorb_s <= 0 or warmup_s < 0 or settle_s < 0:
-            raise DetectorError(f"absorb_s must be > 0, warmup_s and settle_s >= 0, got {absorb_s}, {warmup_s}, {settle_s}")
+            raise DetectorError(
+                f"absorb_s must be > 0, warmup_s and settle_s >= 0, got {absorb_s}, {warmup_s}, {settle_s}"
+            )
         if default_class not in VEHICLE_CLASSES:
             raise DetectorError(f"default_class must be one of {VEHICLE_CLASSES}, got {default_class!r}")
         self.work_width = int(work_width)

@@ -247,7 +247,7 @@ class World:
                 v_des = max(v_des, res[1])
             # Free space ahead of the spawn point?
             lead_gap, lead_v = self._lane_gap_ahead(lane, x0, body.length)
-            need = body.length + 8.0 + v_des * 1.0 + 2.5 * max(0.0, v_des - lead_v)
+            need = body.length + 4.0 + v_des * max(tr.headway_s, 0.5) + 2.5 * max(0.0, v_des - lead_v)
             if lead_gap < need:
                 self.next_spawn[lane.id] = self.t + 0.2
                 continue

@@ -546,6 +546,7 @@ def render_scene(spec: SceneSpec, out_dir: str | Path, progress: bool = True, wr
     cal_doc = json.loads((out / "calibration.json").read_text())
     cal_doc["image_size"] = [cam.width, cam.height]
     (out / "calibration.json").write_text(json.dumps(cal_doc, indent=1))
+    (out / "calibration.json").chmod(0o644)  # save_calibration's temp file is private
     lines = line_groups(cam, spec.road, np.random.default_rng(spec.seed + 99), noise_px=0.5)
     (out / "lines.json").write_text(json.dumps(lines, indent=1))
     return RenderResult(out, n, time.perf_counter() - t_start, truth)

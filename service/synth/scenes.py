@@ -88,7 +88,7 @@ def make_scene(
     lighting = Lighting()
     extra: dict = {}
     if name == "following":
-        traffic = TrafficSpec(flow_per_lane=1500, headway_s=0.6, idm_headway=0.65, speed_kmh=88, lane_change_rate=0.01)
+        traffic = TrafficSpec(flow_per_lane=2200, headway_s=0.6, idm_headway=0.6, speed_kmh=88, lane_change_rate=0.01)
     elif name == "rear_end":
         traffic = TrafficSpec(flow_per_lane=800)
         extra = {"event_heading": "going"}
@@ -103,9 +103,17 @@ def make_scene(
         extra = {"noise_sigma": 5.0}
     spec = SceneSpec(name, cam, road, lighting, traffic, dur, float(fps), int(seed), **extra)
     try:
-        return replace(spec, **overrides)
+        spec = replace(spec, **overrides)
     except TypeError as err:
         raise SceneError(f"bad scene override: {err}") from None
+    if spec.event_heading not in ("going", "coming"):
+        raise SceneError(f"event_heading must be 'going' or 'coming', got {spec.event_heading!r}")
+    for name_, val in (("event_place", spec.event_place), ("event_time", spec.event_time)):
+        if not (math.isfinite(val) and 0.0 <= val <= 1.0):
+            raise SceneError(f"{name_} must be a fraction in [0, 1], got {val}")
+    if not (math.isfinite(spec.noise_sigma) and 0.0 <= spec.noise_sigma <= 50.0):
+        raise SceneError(f"noise_sigma must be between 0 and 50 grey levels, got {spec.noise_sigma}")
+    return spec
 
 
 def sim_range(spec: SceneSpec) -> SimRange:
