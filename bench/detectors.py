@@ -4,6 +4,7 @@
     python bench/detectors.py --scene-dir DIR       # DIR from `crashcast synth`: video.mp4 + truth.json,
                                                     # timing and recall/precision vs truth (IoU >= 0.5)
     python bench/detectors.py --threads 2 --frames 150 --model PATH.onnx
+    python bench/detectors.py --real                # mean vehicles a frame on ../shared/data/videos
 
 Only `detect()` is timed (rendering/decoding excluded).  Scored vehicles: fully visible, box area >=
 --min-area px, and (``iso``) no other vehicle within 6 px; detections overlapping unscored vehicles are
@@ -107,6 +108,37 @@ class Tally:
         return s
 
 
+def real_counts(model: Path | None, threads: int, seconds: float = 8.0) -> None:
+    """Mean vehicles a frame per real video: motion (after warm-up + settling) and the ONNX model."""
+    videos = sorted((DATA / "videos").glob("*")) if (DATA / "videos").is_dir() else []
+    if not videos:
+        print(f"no real videos in {DATA / 'videos'}")
+        return
+    onnx = OnnxDetector(model, threads=threads) if model and model.exists() else None
+    for video in videos:
+        cap = cv2.VideoCapture(str(video))
+        fps = cap.get(cv2.CAP_PROP_FPS) or 25.0
+        motion, m_counts, o_counts, ms = MotionDetector(), [], [], []
+        for i in range(int(fps * seconds)):
+            ok, frame = cap.read()
+            if not ok:
+                break
+            size = f"{frame.shape[1]}x{frame.shape[0]}"
+            c0 = time.process_time()
+            dets = motion.detect(frame, i / fps)
+            ms.append(time.process_time() - c0)
+            if i / fps >= motion.warmup_s + 3.0:
+                m_counts.append(len(dets))
+                if onnx is not None and i % 5 == 0:
+                    o_counts.append(len(onnx.detect(frame, i / fps)))
+        cap.release()
+        line = f"{video.name:28s} {size:9s} motion {np.mean(m_counts):5.2f} a frame"
+        line += f" ({1e3 * np.mean(ms):.2f} ms cpu)"
+        if o_counts:
+            line += f" | {model.stem} {np.mean(o_counts):5.2f} a frame"
+        print(line)
+
+
 def main() -> None:
     ap = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
     ap.add_argument("--scene-dir", type=Path, help="rendered synthetic scene (video.mp4, truth.json)")
@@ -116,8 +148,12 @@ def main() -> None:
     ap.add_argument("--min-area", type=float, default=1000.0, help="scored vehicles: box area >= this (px)")
     ap.add_argument("--all", action="store_true", help="score every fully visible vehicle, not only isolated ones")
     ap.add_argument("--score-from", type=float, default=4.5, help="seconds before scoring starts")
+    ap.add_argument("--real", action="store_true", help="vehicle counts on the real videos in ../shared/data")
     args = ap.parse_args()
     cv2.setNumThreads(args.threads)
+    if args.real:
+        real_counts(args.model, args.threads)
+        return
     detectors: dict[str, object] = {
         "motion (640, default)": MotionDetector(),
         "motion (640, refine)": MotionDetector(refine=True),

@@ -20,7 +20,6 @@ from dataclasses import dataclass, field
 import numpy as np
 import scipy.fft
 from scipy import ndimage
-from scipy.sparse.csgraph import connected_components
 
 from service.danger_config import DangerConfig
 from service.gaps import quad_distance
@@ -147,15 +146,39 @@ def occupancy_windows(
     return p, i0
 
 
-def _components(lo: np.ndarray, hi: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
-    """Groups of boxes [lo, hi] that overlap (transitively): (indices of boxes in some group, group label each)."""
-    ov = np.all((lo[:, None, :] <= hi[None, :, :]) & (lo[None, :, :] <= hi[:, None, :]), axis=2)
-    np.fill_diagonal(ov, False)
-    members = np.nonzero(ov.any(axis=1))[0]
-    if len(members) == 0:
-        return members, members
-    _, labels = connected_components(ov[np.ix_(members, members)], directed=False)
-    return members, labels
+def _groups(lo: np.ndarray, hi: np.ndarray) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+    """Vehicles whose boxes [lo, hi] (K horizons, N, 2) overlap another's at the same horizon, grouped
+    transitively.  Returns (horizon index, vehicle index, group label) of every member.
+    """
+    k, n = lo.shape[:2]
+    lx, ly, hx, hy = lo[..., 0], lo[..., 1], hi[..., 0], hi[..., 1]
+    ov = (lx[:, :, None] <= hx[:, None, :]) & (lx[:, None, :] <= hx[:, :, None])
+    ov &= ly[:, :, None] <= hy[:, None, :]
+    ov &= ly[:, None, :] <= hy[:, :, None]
+    kk, a, b = np.nonzero(np.triu(ov, k=1))
+    if len(kk) == 0:
+        e = np.zeros(0, dtype=np.int64)
+        return e, e, e
+    u, v = kk * n + a, kk * n + b
+    nodes = np.unique(np.concatenate([u, v]))
+    # Union-find over the (few) overlapping pairs.
+    parent = dict.fromkeys(nodes.tolist())
+    for x in parent:
+        parent[x] = x
+
+    def find(x: int) -> int:
+        while parent[x] != x:
+            parent[x] = parent[parent[x]]
+            x = parent[x]
+        return x
+
+    for x, y in zip(u.tolist(), v.tolist(), strict=True):
+        rx, ry = find(x), find(y)
+        if rx != ry:
+            parent[rx] = ry
+    roots = np.array([find(x) for x in nodes.tolist()])
+    _, labels = np.unique(roots, return_inverse=True)
+    return nodes // n, nodes % n, labels.astype(np.int64)
 
 
 def _atlas(
@@ -209,30 +232,22 @@ def danger_map(batch: VehicleBatch, cfg: DangerConfig | None = None, keep_grid: 
     if n < 2 or k == 0:
         return DangerMapResult(hz, peak, peak_xy)
     # Candidates of every horizon, grouped by overlap; all rasterised and blurred in one batch.
-    fps, covs, owner, group, ghz = [], [], [], [], []
-    n_groups = 0
-    for kk, h in enumerate(hz_idx):
-        fp = batch.footprint + (batch.pred_mean[:, h] - batch.pos)[:, None, :]
-        cov = batch.pred_cov[:, h]
-        # Danger needs two vehicles likely on one cell: beyond candidate_sigmas a vehicle's occupancy
-        # is below a few per cent, so only vehicles whose such boxes overlap another's are mapped.
-        sig = np.sqrt(np.maximum(np.stack([cov[:, 0, 0], cov[:, 1, 1]], axis=1), 0.0))
-        cand, lab = _components(
-            fp.min(axis=1) - cfg.candidate_sigmas * sig, fp.max(axis=1) + cfg.candidate_sigmas * sig
-        )
-        if len(cand) < 2:
-            continue
-        fps.append(fp[cand])
-        covs.append(cov[cand])
-        owner.append(cand)
-        group.append(lab + n_groups)
-        ng = int(lab.max()) + 1
-        ghz.append(np.full(ng, kk))
-        n_groups += ng
-    if n_groups == 0:
+    # Danger needs two vehicles likely on one cell: beyond candidate_sigmas a vehicle's occupancy is
+    # below a few per cent, so only vehicles whose such boxes overlap another's are mapped.
+    shift = batch.pred_mean[:, hz_idx] - batch.pos[:, None, :]  # (N, K, 2)
+    cov_k = batch.pred_cov[:, hz_idx]  # (N, K, 2, 2)
+    sig = np.sqrt(np.maximum(np.stack([cov_k[..., 0, 0], cov_k[..., 1, 1]], axis=-1), 0.0))  # (N, K, 2)
+    reach = cfg.candidate_sigmas * sig
+    lo = (batch.footprint.min(axis=1)[:, None, :] + shift - reach).transpose(1, 0, 2)  # (K, N, 2)
+    hi = (batch.footprint.max(axis=1)[:, None, :] + shift + reach).transpose(1, 0, 2)
+    cand_k, owner_all, group_all = _groups(lo, hi)
+    if len(owner_all) == 0:
         return DangerMapResult(hz, peak, peak_xy)
-    fp_all, cov_all = np.concatenate(fps), np.concatenate(covs)
-    owner_all, group_all, group_hz = np.concatenate(owner), np.concatenate(group), np.concatenate(ghz)
+    n_groups = int(group_all.max()) + 1
+    group_hz = np.zeros(n_groups, dtype=np.int64)
+    group_hz[group_all] = cand_k
+    fp_all = batch.footprint[owner_all] + shift[owner_all, cand_k][:, None, :]
+    cov_all = cov_k[owner_all, cand_k]
     p, i0 = occupancy_windows(fp_all, cov_all, cfg)
     danger, canvas, start = _atlas(p, i0, group_all, n_groups)
     # Peak of each group (segments of the atlas), then of each horizon.
@@ -286,7 +301,7 @@ def danger_map(batch: VehicleBatch, cfg: DangerConfig | None = None, keep_grid: 
     return DangerMapResult(hz, peak, peak_xy, out, grid)
 
 
-def _refine_contacts(batch: VehicleBatch, preds: list[CrashPrediction], steps: int = 48) -> None:
+def _refine_contacts(batch: VehicleBatch, preds: list[CrashPrediction], steps: int = 32) -> None:
     """Time and place of the first contact of the predicted mean footprints, between the horizons.
 
     The horizons are coarse (a crash found at 1.5 s may begin at 0.9 s, 20 m before the overlap

@@ -311,20 +311,21 @@ def pair_measures(batch: VehicleBatch, cfg: DangerConfig | None = None, gaps: np
     with np.errstate(divide="ignore", invalid="ignore"):
         # DRAC = v_c² / (2 gap) with v_c = gap / TTC the mean closing speed until contact.
         drac = np.where(np.isfinite(ttc) & (ttc > 0), gap / (2.0 * ttc**2), np.nan)
-    dp = batch.pos[None, :, :] - batch.pos[:, None, :]  # j - i
-    dv = batch.vel[None, :, :] - batch.vel[:, None, :]
-    dist = np.linalg.norm(dp, axis=2)
+    px, py, vx, vy = batch.pos[:, 0], batch.pos[:, 1], batch.vel[:, 0], batch.vel[:, 1]
+    dpx, dpy = px[None, :] - px[:, None], py[None, :] - py[:, None]  # [i, j] = j - i
+    dvx, dvy = vx[None, :] - vx[:, None], vy[None, :] - vy[:, None]
+    dist = np.sqrt(dpx**2 + dpy**2)
     with np.errstate(divide="ignore", invalid="ignore"):
-        closing = np.where(dist > 0, -np.einsum("ijk,ijk->ij", dp, dv) / dist, 0.0)
+        closing = np.where(dist > 0, -(dpx * dvx + dpy * dvy) / dist, 0.0)
     head = headings(batch)
-    angle = angle_between(head[:, None, :], head[None, :, :])
+    angle = np.degrees(np.arccos(np.clip(head @ head.T, -1.0, 1.0)))
     hw, leader = time_headway(batch, head, cfg)
     return PairMeasures(
         gap=gap,
         ttc=ttc,
         drac=drac,
         closing=closing,
-        delta_v=np.linalg.norm(dv, axis=2),
+        delta_v=np.sqrt(dvx**2 + dvy**2),
         angle=angle,
         headway=hw,
         leader=leader,

@@ -108,7 +108,7 @@ def serve(tmp_path: Path) -> Iterator[Any]:
 
 def see_camera_working(s: Served, cam: str, name: str) -> dict[str, Any]:
     """/readyz, then the camera in the list, online, and live vehicles on the road."""
-    wait_until(lambda: httpx.get(s.base + "/readyz", timeout=2).status_code == 200 or s.get("/healthz"), 60, "/readyz")
+    wait_until(lambda: s.get("/healthz") and httpx.get(s.base + "/readyz", timeout=2).status_code == 200, 60, "/readyz")
     wait_until(lambda: s.get(f"/cameras/{cam}").status_code == 200, 20, f"camera {cam}")
     assert s.get(f"/cameras/{cam}").json()["config"]["name"] == name
     status = wait_until(lambda: (st := s.get(f"/cameras/{cam}/status").json())["online"] and st, 60, "camera online")

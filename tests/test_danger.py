@@ -207,10 +207,10 @@ def test_sharp_footprints_overlap_gives_certain_danger_on_the_overlap_only():
     assert set(np.unique(g.danger)) <= {0.0, 1.0}
     [pred] = res.predictions
     assert pred.pair == (1, 2) and pred.horizon_s == 1.0 and pred.danger == 1.0
-    # the mean footprints first touch when 4 + 10 t = 10 + 3 t (t = 6/7 s), found on a 1/48 s grid;
+    # the mean footprints first touch when 4 + 10 t = 10 + 3 t (t = 6/7 s), found on a 1/32 s grid;
     # the location is then midway between the centres
     t_c = 6 / 7
-    assert t_c <= pred.contact_s <= t_c + 1 / 48
+    assert t_c <= pred.contact_s <= t_c + 1 / 32
     tc = pred.contact_s
     assert pred.location[0] == pytest.approx(((2 + 10 * tc) + (12 + 3 * tc)) / 2)
     assert pred.location[1] == pytest.approx(1.0)

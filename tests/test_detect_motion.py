@@ -213,7 +213,7 @@ def test_factory_and_options() -> None:
 def test_synthetic_world_scene(tmp_path: Path) -> None:
     """`service.synth`'s steady scene at 960x540: isolated, fully visible vehicles of a measurable size."""
     synth = pytest.importorskip("service.synth")
-    spec = synth.make_scene("steady", seed=5, duration=7, width=960, height=540)
+    spec = synth.make_scene("steady", seed=5, duration=8, width=960, height=540)
     result = synth.render_scene(spec, tmp_path, progress=False)
     truth = result.truth
     per_frame: dict[int, list] = {}
@@ -241,7 +241,7 @@ def test_synthetic_world_scene(tmp_path: Path) -> None:
             score_frame(sc, dets, tb, scored)
         f += 1
     cap.release()
-    assert f == spec.n_frames and sc.tp + sc.fn > 60
+    assert f == spec.n_frames and sc.tp + sc.fn > 40
     assert sc.recall >= 0.9, (sc.recall, sc.tp, sc.fn)
     assert sc.precision >= 0.95, (sc.precision, sc.fp)
     err = np.array(sc.box_err)

@@ -50,12 +50,17 @@ def _shrink(frame: np.ndarray, ww: int, wh: int) -> np.ndarray:
     return img
 
 
+def _extent(d: Detection) -> float:
+    w, h = d.box[2] - d.box[0] + 1.0, d.box[3] - d.box[1] + 1.0
+    return float(cv2.contourArea(d.contour.astype(np.float32))) / (w * h)
+
+
 class MotionDetector:
     """Moving-blob detector.  Sizes are full-resolution pixels except the morphology kernels (work pixels).
 
     Main knobs: `work_width` (resolution the model runs at: cost vs. outline detail), `var_threshold`
     (MOG2's squared Mahalanobis distance for foreground), `absorb_s` (how long a stopped object stays
-    foreground), `warmup_s`, `min_area` (None: max(80, 2.5e-4 x frame area)), `min_solidity`, `refine`,
+    foreground), `warmup_s`, `min_area` (None: max(80, 2.5e-4 x frame area)), `min_solidity`, `min_extent`, `refine`,
     `size_to_class(box, area_px) -> class` (without calibration a blob's size says little, so every blob is
     `default_class` unless a hook is given).
     """
@@ -81,6 +86,7 @@ class MotionDetector:
         size_to_class: SizeToClass | None = None,
         default_class: str = "car",
         min_solidity: float = 0.6,
+        min_extent: float = 0.3,
     ) -> None:
         if algorithm not in ("mog2", "knn"):
             raise DetectorError(f"motion algorithm must be 'mog2' or 'knn', got {algorithm!r}")
@@ -111,6 +117,7 @@ class MotionDetector:
         self.size_to_class = size_to_class
         self.default_class = default_class
         self.min_solidity = float(min_solidity)
+        self.min_extent = float(min_extent)
         self.reset()
 
     def reset(self) -> None:
@@ -232,8 +239,9 @@ class MotionDetector:
         for c in contours:
             det = self._refined(frame, small.shape, c, sx, sy) if self.refine and self._bg is not None else None
             out.append(det if det is not None else self._coarse(c, sx, sy))
-        # a vehicle is a compact blob; flicker of edges and foliage makes ragged, hollow ones
-        return [d for d in out if d.score >= self.min_solidity]
+        # a vehicle is a compact blob filling much of its box; flicker of edges and foliage makes ragged,
+        # hollow ones (low solidity) and thin diagonal streaks (low extent: blob area / box area)
+        return [d for d in out if d.score >= self.min_solidity and _extent(d) >= self.min_extent]
 
     # -- helpers ----------------------------------------------------------------------------------------
 
