@@ -114,6 +114,11 @@ def occupancy_windows(
         )
     if not np.all(np.isfinite(cov)):
         raise ValueError("occupancy_windows: covariances must be finite")
+    if m:
+        # A filter's covariance can come out slightly asymmetric or indefinite from round-off; a negative
+        # variance would make the Gaussian's transfer function grow without bound, so project onto PSD.
+        ev, vec = np.linalg.eigh(0.5 * (cov + cov.transpose(0, 2, 1)))
+        cov = np.einsum("mij,mj,mkj->mik", vec, np.maximum(ev, 0.0), vec)
     c = cfg.cell_m
     cap = int(np.ceil(cfg.max_window_m / c))
     lo, hi = _window_bounds(fp, cov, cfg)

@@ -389,8 +389,17 @@ class EventEngine:
         self._expire(t)
         return out
 
+    MAX_RECORDS = 10_000  # a long-running camera keeps this many conflict records (oldest dropped first)
+
     def conflict_records(self) -> list[ConflictRecord]:
         return sorted(self._records.values(), key=lambda r: (r.t_start, r.incident_id))
+
+    def drain_conflict_records(self, closed_only: bool = True) -> list[ConflictRecord]:
+        """Hand over (and forget) the conflict records, by default only those of closed incidents."""
+        t = self._t_last
+        done = [k for k, r in self._records.items() if not closed_only or t - r.t_end > self.cfg.incident_close_s]
+        out = [self._records.pop(k) for k in done]
+        return sorted(out, key=lambda r: (r.t_start, r.incident_id))
 
     def ssam_csv(self) -> str:
         return ssam_csv(self._records.values(), self.cfg)
@@ -642,6 +651,10 @@ class EventEngine:
         self._timers.prune(t)
         if len(self._incidents) > 64:
             self._incidents = {k: v for k, v in self._incidents.items() if t - v.last_t <= cfg.incident_close_s}
+        if len(self._records) > self.MAX_RECORDS:
+            excess = len(self._records) - self.MAX_RECORDS
+            for k in sorted(self._records, key=lambda k: self._records[k].t_end)[:excess]:
+                del self._records[k]
         old = [k for k, v in self._vehicles.items() if t - v.last_seen > cfg.incident_close_s]
         for k in old:
             del self._vehicles[k]

@@ -320,3 +320,13 @@ def test_camera_thresholds_override_the_defaults():
     assert DangerConfig.for_camera({"speed_limit_kmh": 60}, speed_limit_kmh=80).speed_limit_kmh == 60
     with pytest.raises(ValueError, match="greater than 0"):
         DangerConfig.for_camera({"ttc_s": -1})
+
+
+def test_unusable_predictions_are_left_out_not_fatal():
+    # a fresh track whose filter has no prediction yet (nan), and one with a round-off indefinite covariance
+    b = batch([[0, 0], [14, 0], [40, 0]], [[20, 0], [10, 0], [10, 0]])
+    b.pred_mean[2] = np.nan
+    b.pred_cov[1, :, 0, 1] = b.pred_cov[1, :, 1, 0] = 1e-3 + np.sqrt(b.pred_cov[1, :, 0, 0] * b.pred_cov[1, :, 1, 1])
+    res = danger_map(b, DangerConfig())
+    assert [p.pair for p in res.predictions] == [(1, 2)]
+    assert np.all((res.peak >= 0) & (res.peak <= 1))

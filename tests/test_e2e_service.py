@@ -199,6 +199,10 @@ def test_a_crash_reaches_a_websocket_client_and_a_signed_webhook(
         if is_the_crash(msg["alert"], collision, scene["n_frames"]):
             hit = msg
     alert = hit["alert"]
+    print(
+        f"\ncrash alert {alert['type']} at {alert['location_m']} frame {alert['frame']} "
+        f"({distance_to_crash(alert, collision):.1f} m from the truth contact at {collision['location_m']})"
+    )
     # Where to send help: the camera's name and location ride on the alert itself.
     assert alert["camera"] == "crash" and alert["camera_name"] == "D1 Gate 4 (synthetic)"
     assert alert["camera_location"] == LOCATION
@@ -272,7 +276,7 @@ def test_a_calibration_uploaded_while_the_worker_runs_changes_the_reported_speed
     with connect(f"{e2e_api.ws_url}/api/v1/ws/cameras/crash?last_id=0", open_timeout=10, max_size=None) as ws:
         assert json.loads(ws.recv(timeout=10))["type"] == "hello"
         deadline = time.monotonic() + 60
-        while len(ratios()) < 15:
+        while len(ratios()) < 25:
             assert time.monotonic() < deadline, f"too few comparable frames: {len(before)} before, {len(after)} after"
             msg = json.loads(ws.recv(timeout=10))
             if msg["type"] != "state":
@@ -291,6 +295,7 @@ def test_a_calibration_uploaded_while_the_worker_runs_changes_the_reported_speed
                 before[f] = speed
             elif st["captured_at"] > put_at + 1.0:  # the worker polls the version a few times a second
                 after[f] = speed
+    print(f"\nspeed ratio after/before the doubled scale: median {np.median(ratios()):.3f} over {len(ratios())} frames")
     assert float(np.median(ratios())) == pytest.approx(2.0, rel=0.2), ratios()
 
 

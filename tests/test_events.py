@@ -155,6 +155,33 @@ def test_near_miss_is_a_conflict_but_no_crash():
     assert {row["vehicle_a"], row["vehicle_b"]} == {"1", "2"}
 
 
+def crossing(gap_s: float) -> Scene:
+    """A drives +y over a crossing at 10 m/s; B drives +x and enters it ``gap_s`` after A has left."""
+
+    def scene(t: float) -> list[tuple[float, ...]]:
+        # A's rear leaves B's path (y = 0.9) at 1.315 s; B's front enters A's path (x = -0.9) then + gap_s
+        x_b = -0.9 - L / 2 + 10 * (t - 1.315 - gap_s)
+        return [(1, 0, -10 + 10 * t, 0, 10, 0, 0), (2, x_b, 0, 10, 0, 0, 0)]
+
+    return scene
+
+
+def test_post_encroachment_at_a_crossing_is_a_crossing_conflict():
+    alerts, engine = run(crossing(1.0), 5.0)
+    [conflict] = of(alerts, "conflict")  # one incident, sent once
+    assert conflict.vehicles == [1, 2]
+    assert conflict.measures["ttc_s"] is None  # never on a collision course
+    assert 1.0 <= conflict.measures["pet_s"] <= 1.0 + 0.5 * math.sqrt(2) / 10 + 2 * DT
+    assert conflict.measures["angle_deg"] == pytest.approx(90.0)
+    [row] = list(csv.DictReader(io.StringIO(engine.ssam_csv())))
+    assert row["conflict_type"] == "crossing" and float(row["pet_s"]) == pytest.approx(conflict.measures["pet_s"])
+    assert row["ttc_s"] == ""
+    assert engine.drain_conflict_records() == []  # the incident is still open at the end of the run
+    [rec] = engine.drain_conflict_records(closed_only=False)
+    assert rec.vehicles == (1, 2) and engine.conflict_records() == []
+    assert of(run(crossing(2.5), 6.0)[0], "conflict") == []  # PET 2.5 s: no conflict
+
+
 def test_momentary_box_overlaps_between_adjacent_lanes_raise_no_crash():
     # neighbours 2.0 m apart (0.2 m clear); every second the 3D box of one jumps 0.3 m sideways
     # for a frame, as box noise does, and the footprints overlap.
