@@ -103,7 +103,12 @@ def per_frame_cost(cal: Calibration, n_vehicles: int, frames: int = 150) -> dict
             mean, cov = kin.predict(horizons, known)
         t2 = time.perf_counter()
         if known.size:
-            fp = np.stack([st.pos[k] + np.array([[2.25, 0.9], [-2.25, 0.9], [-2.25, -0.9], [2.25, -0.9]]) for k in range(len(known))])
+            fp = np.stack(
+                [
+                    st.pos[k] + np.array([[2.25, 0.9], [-2.25, 0.9], [-2.25, -0.9], [2.25, -0.9]])
+                    for k in range(len(known))
+                ]
+            )
             batch = VehicleBatch(
                 ids=known,
                 cls=np.array(["car"] * len(known)),

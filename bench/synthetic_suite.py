@@ -46,7 +46,18 @@ def main() -> None:
     def analyse(scene: Path) -> None:
         out = args.root / "analyze" / scene.name
         cal = scene / ("calibration.json" if args.exact else "lines.json")
-        cmd = [*exe, "analyze", str(scene / "video.mp4"), "-c", str(cal), "-o", str(out), "-q", "--detector", args.detector]
+        cmd = [
+            *exe,
+            "analyze",
+            str(scene / "video.mp4"),
+            "-c",
+            str(cal),
+            "-o",
+            str(out),
+            "-q",
+            "--detector",
+            args.detector,
+        ]
         if args.model:
             cmd += ["--model", args.model]
         if args.annotated:

@@ -45,8 +45,12 @@ def annotate_frame(frame: np.ndarray, cal: Calibration, result, alerts: list[Ale
         anchor = fp.min(axis=0) if np.all(np.isfinite(fp)) else None
         if anchor is not None:
             label = f"#{vid} {batch.speed[k] * 3.6:.0f} km/h"
-            cv2.putText(out, label, _pt(anchor - [0, 6 * scale]), cv2.FONT_HERSHEY_SIMPLEX, 0.5 * scale, (0, 0, 0), 3 * scale)
-            cv2.putText(out, label, _pt(anchor - [0, 6 * scale]), cv2.FONT_HERSHEY_SIMPLEX, 0.5 * scale, (255, 255, 255), scale)
+            cv2.putText(
+                out, label, _pt(anchor - [0, 6 * scale]), cv2.FONT_HERSHEY_SIMPLEX, 0.5 * scale, (0, 0, 0), 3 * scale
+            )
+            cv2.putText(
+                out, label, _pt(anchor - [0, 6 * scale]), cv2.FONT_HERSHEY_SIMPLEX, 0.5 * scale, (255, 255, 255), scale
+            )
     if len(batch) >= 2:
         from service.gaps import pairwise_gaps
 
@@ -60,7 +64,9 @@ def annotate_frame(frame: np.ndarray, cal: Calibration, result, alerts: list[Ale
                     if np.all(np.isfinite(ends)):
                         cv2.line(out, _pt(ends[0]), _pt(ends[1]), (0, 255, 255), scale, cv2.LINE_AA)
                         mid = ends.mean(axis=0)
-                        cv2.putText(out, f"{g:.1f} m", _pt(mid), cv2.FONT_HERSHEY_SIMPLEX, 0.45 * scale, (0, 255, 255), scale)
+                        cv2.putText(
+                            out, f"{g:.1f} m", _pt(mid), cv2.FONT_HERSHEY_SIMPLEX, 0.45 * scale, (0, 255, 255), scale
+                        )
     y = 24 * scale
     for a in alerts or []:
         colour = ALERT_COLOURS.get(a.type, (255, 255, 255))

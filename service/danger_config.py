@@ -57,6 +57,13 @@ class DangerConfig(BaseModel):
     )
     crash_danger: Prob = Field(0.5, description="crash_predicted when a cell's danger reaches this")
     crash_predicted_sustain_s: NonNeg = Field(0.08, description="danger must stay high this long")
+    predict_min_closing_mps: NonNeg = Field(0.3, description="crash_predicted only between vehicles closing this fast")
+    opposite_min_deg: Annotated[float, Field(gt=90, le=180)] = Field(
+        150.0, description="vehicles heading apart by more than this pass in opposite lanes ..."
+    )
+    opposite_lateral_margin_m: NonNeg = Field(
+        0.5, description="... and only count once their paths are laterally closer than half their widths plus this"
+    )
     blur_sigmas: Pos = Field(3.5, description="occupancy window reaches this many sigmas beyond the footprint")
     candidate_sigmas: Pos = Field(
         2.0, description="vehicles are mapped only where their footprint plus this many sigmas meets another's"
@@ -66,9 +73,14 @@ class DangerConfig(BaseModel):
     # --- crash detected -------------------------------------------------------------------------
     contact_gap_m: NonNeg = Field(0.05, description="footprints closer than this touch")
     contact_min_s: NonNeg = Field(0.04, description="contact must last this long (one frame at 25 fps)")
-    impact_decel_mps2: Pos = Field(4.5, description="impact signature: a speed drop at least this steep")
+    impact_decel_mps2: Pos = Field(4.5, description="reported: the steepest speed drop after the contact")
     decel_window_s: Pos = Field(0.3, description="speed drop measured over this window")
-    impact_window_s: Pos = Field(1.5, description="the signature must come within this of the first contact")
+    impact_window_s: Pos = Field(5.0, description="the impact signature must come within this of the first contact")
+    impact_drop_frac: Annotated[float, Field(gt=0, le=1)] = Field(
+        0.5, description="impact signature: a vehicle of the pair loses this fraction of its speed at contact ..."
+    )
+    impact_min_drop_kmh: NonNeg = Field(20.0, description="... and at least this much ...")
+    impact_sustain_s: NonNeg = Field(0.8, description="... and stays that slow this long (box noise does not)")
     min_impact_dv_kmh: NonNeg = Field(3.0, description="relative speed at contact below this is no impact")
 
     # --- stopped vehicle ------------------------------------------------------------------------

@@ -28,6 +28,9 @@ MIN_VISIBLE_FRAMES = 10  # true vehicles measurable for fewer frames are not cou
 # The "measurement area" (the paper's lidar zone): a vehicle counts in frames where it is fully
 # visible and its silhouette is at least this fraction of the frame height tall and wide.
 MIN_BOX_FRAC = 0.025
+# Background subtraction learns the empty road first (the motion detector's warm-up); a live
+# camera does this once at start-up, so recall is counted from then on.
+WARMUP_S = 2.0
 MIN_TRACK_FRAMES = 10  # shorter tracks are not counted in precision
 WARMUP_OBS = 5  # the paper leaves out predictions from tracks with a shorter history
 IOU_MIN = 0.5
@@ -125,7 +128,7 @@ def score_scene(truth_dir: str | Path, analyze_dir: str | Path) -> SceneScore:
         v.id: {
             f
             for f, ok, b in zip(v.frame, v.fully_visible, v.image_box, strict=True)
-            if ok and b[2] - b[0] >= min_px and b[3] - b[1] >= min_px
+            if ok and b[2] - b[0] >= min_px and b[3] - b[1] >= min_px and f >= WARMUP_S * truth.fps
         }
         for v in truth.vehicles
     }
@@ -161,7 +164,7 @@ def score_scene(truth_dir: str | Path, analyze_dir: str | Path) -> SceneScore:
     # --- speed, position, prediction errors ---------------------------------------------------
     seen: dict[int, int] = defaultdict(int)
     last: dict[int, tuple[float, int]] = {}
-    for f, e, vid, k in matches:
+    for _f, e, vid, k in matches:
         tid = e["id"]
         if owner.get(tid, (None,))[0] != vid:
             continue
@@ -217,9 +220,7 @@ def score_scene(truth_dir: str | Path, analyze_dir: str | Path) -> SceneScore:
     # Crash alerts about vehicles already stopped after a true crash are the same incident.
     after = [c.t for c in truth.collisions]
     sc.false_crash_alerts = sum(
-        1
-        for a in crash_alerts
-        if a["id"] not in used and not any(0 <= a["t"] - t0 <= 60.0 for t0 in after)
+        1 for a in crash_alerts if a["id"] not in used and not any(0 <= a["t"] - t0 <= 60.0 for t0 in after)
     )
     stopped_alerts = [a for a in incidents.values() if a["type"] == "stopped_vehicle"]
     for s in truth.stopped:
@@ -271,7 +272,12 @@ def _stats(values: list[float]) -> dict[str, float | None]:
     if not values:
         return {"mean": None, "median": None, "n": 0}
     a = np.asarray(values)
-    return {"mean": float(a.mean()), "median": float(np.median(a)), "p95": float(np.percentile(a, 95)), "n": int(a.size)}
+    return {
+        "mean": float(a.mean()),
+        "median": float(np.median(a)),
+        "p95": float(np.percentile(a, 95)),
+        "n": int(a.size),
+    }
 
 
 def summarise(scores: list[SceneScore]) -> dict:

@@ -280,8 +280,9 @@ class _Contact:
     last_t: float
     dv_kmh: float  # relative speed at first contact (before the impact changes it)
     speed_kmh: float  # faster vehicle at first contact
+    pre_kmh: tuple[float, float] = (0.0, 0.0)  # each vehicle's speed just before the contact
     max_decel: float = 0.0
-    stopped: bool = False
+    slow_since: float | None = None  # since when a vehicle of the pair has lost most of its speed
     fired: bool = False
 
 
@@ -357,6 +358,8 @@ class EventEngine:
             following = pm.angle[iu, ju] < cfg.rear_end_max_deg
             hit = gate & ((ttc <= cfg.ttc_s) | (following & (np.nan_to_num(drac, nan=0.0) >= cfg.drac_mps2)))
             for i, j in zip(iu[hit].tolist(), ju[hit].tolist(), strict=True):
+                if pm.angle[i, j] >= cfg.opposite_min_deg and not self._paths_meet(batch, i, j):
+                    continue  # oncoming traffic passing in its own lane
                 key = ("conflict", *sorted((int(ids[i]), int(ids[j]))))
                 if self._timers.update(key, t) >= cfg.conflict_sustain_s:
                     m = self._pair_dict(batch, pm, i, j)
@@ -526,37 +529,59 @@ class EventEngine:
         if a is not None and b is not None and a.prev_vel is not None and b.prev_vel is not None:
             dv = max(dv, float(np.linalg.norm(a.prev_vel - b.prev_vel)))
         # The velocities a frame before contact, before any impact shows in the filter.
-        for mem in (a, b):
+        pre = []
+        for mem, k in ((a, i), (b, j)):
+            v = float(batch.speed[k])
             if mem is not None and mem.prev_speed is not None:
-                sp = max(sp, mem.prev_speed)
-        return _Contact(first_t=t, last_t=t, dv_kmh=dv * KMH, speed_kmh=float(sp) * KMH)
+                v = max(v, mem.prev_speed)
+            pre.append(v * KMH)
+        sp = max(sp, *(p / KMH for p in pre))
+        return _Contact(first_t=t, last_t=t, dv_kmh=dv * KMH, speed_kmh=float(sp) * KMH, pre_kmh=(pre[0], pre[1]))
 
     def _crash_detected(self, out, frame, t, batch: VehicleBatch, pm, index: dict[int, int]) -> None:
         cfg = self.cfg
         for pair, c in list(self._contacts.items()):
-            if t - c.last_t > max(cfg.grace_s, cfg.incident_close_s if c.fired else 0.0):
+            # Vehicles part after an impact: an unfired contact waits out the impact window.
+            if (c.fired and t - c.last_t > cfg.incident_close_s) or (
+                not c.fired and t - c.first_t > cfg.impact_window_s
+            ):
                 del self._contacts[pair]
                 continue
             i, j = index.get(pair[0]), index.get(pair[1])
-            if i is None or j is None:
+            present = [k for k in (i, j) if k is not None]
+            if not present:
                 continue
-            c.max_decel = max(c.max_decel, self._vehicles[pair[0]].decel, self._vehicles[pair[1]].decel)
-            slow = min(batch.speed[i], batch.speed[j]) * KMH <= cfg.stopped_speed_kmh
-            c.stopped = c.stopped or (slow and c.speed_kmh >= cfg.min_conflict_speed_kmh)
-            m = self._pair_dict(batch, pm, i, j)
+            # After an impact one vehicle may leave the view (or its track): judge on who is left.
+            c.max_decel = max([c.max_decel] + [self._vehicles[int(batch.ids[k])].decel for k in present])
+            if i is not None and j is not None:
+                m = self._pair_dict(batch, pm, i, j)
+                loc = self._mid(batch, i, j)
+            else:
+                k = present[0]
+                m = {"speed_kmh": float(batch.speed[k]) * KMH}
+                loc = (float(batch.pos[k, 0]), float(batch.pos[k, 1]))
             m["delta_v_kmh"] = c.dv_kmh
             m["impact_decel_mps2"] = c.max_decel
             sev = 0.6 + 0.4 * _clip01(c.dv_kmh / 40.0)
-            key, loc = ("crash_detected", *pair), self._mid(batch, i, j)
+            key = ("crash_detected", *pair)
             if c.fired:
                 if c.last_t == t:  # still in contact: keep the incident alive
                     self._emit(out, key, "crash_detected", pair, frame, t, sev, loc, m)
                 continue
-            if t - c.first_t > cfg.impact_window_s:
-                continue
             if t - c.first_t + 1e-9 < cfg.contact_min_s or c.dv_kmh < cfg.min_impact_dv_kmh:
                 continue
-            if c.max_decel >= cfg.impact_decel_mps2 or c.stopped:
+            # The impact signature: a vehicle of the pair keeps most of its speed lost.  Box noise
+            # and blobs merging in the image make momentary overlaps and speed dips, not this.
+            lost = False
+            for n, k in enumerate((i, j)):
+                if k is not None:
+                    p, v = c.pre_kmh[n], float(batch.speed[k]) * KMH
+                    lost |= p - v >= max(cfg.impact_min_drop_kmh, cfg.impact_drop_frac * p)
+            if not lost:
+                c.slow_since = None
+                continue
+            c.slow_since = t if c.slow_since is None else c.slow_since
+            if t - c.slow_since + 1e-9 >= cfg.impact_sustain_s:
                 c.fired = True
                 self._emit(out, key, "crash_detected", pair, frame, t, sev, loc, m)
 
@@ -585,6 +610,12 @@ class EventEngine:
                 continue
             if max(batch.speed[i], batch.speed[j]) * KMH < cfg.min_conflict_speed_kmh:
                 continue
+            # A prediction is about vehicles still apart and closing; touching ones are the
+            # crash detector's business.
+            if pm.gap[i, j] <= cfg.contact_gap_m or pm.closing[i, j] < cfg.predict_min_closing_mps:
+                continue
+            if pm.angle[i, j] >= cfg.opposite_min_deg and not self._paths_meet(batch, i, j):
+                continue
             key = ("crash_predicted", *pr.pair)
             if self._timers.update(key, t) + 1e-9 < cfg.crash_predicted_sustain_s:
                 continue
@@ -593,6 +624,14 @@ class EventEngine:
             m["horizon_s"] = pr.horizon_s
             m["contact_in_s"] = pr.contact_s
             self._emit(out, key, "crash_predicted", pr.pair, frame, t, pr.danger, pr.location, m)
+
+    def _paths_meet(self, batch: VehicleBatch, i: int, j: int) -> bool:
+        """Whether two opposing vehicles' paths overlap laterally (else they pass in their lanes)."""
+        d = batch.vel[i] / max(float(batch.speed[i]), 1e-6)
+        normal = np.array([-d[1], d[0]])
+        lateral = abs(float((batch.pos[j] - batch.pos[i]) @ normal))
+        half = [0.5 * float(np.ptp(batch.footprint[k] @ normal)) for k in (i, j)]
+        return lateral <= half[0] + half[1] + self.cfg.opposite_lateral_margin_m
 
     def _stopped(self, out, frame, t, batch: VehicleBatch, valid: np.ndarray) -> None:
         cfg = self.cfg

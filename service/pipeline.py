@@ -17,7 +17,7 @@ from service.detect.base import Detector
 from service.detect.filters import FilterConfig, filter_detections
 from service.events import EventEngine
 from service.geometry import image_to_road, road_to_image
-from service.kinematics import KinematicsConfig, RoadKinematics
+from service.kinematics import KinematicsConfig, RoadKinematics, road_noise_std
 from service.safety import VehicleBatch
 from service.schemas import Alert, FrameState, VehicleState
 from service.tracking import Tracker, TrackerConfig
@@ -40,6 +40,11 @@ class PipelineConfig:
     filters: FilterConfig | None = None
     horizons: tuple[float, ...] = DANGER_HORIZONS
     max_box_residual_px: float = 12.0  # a contour a box explains worse than this is not measured
+    # Footprint noise in image pixels (box fit on a motion contour); turned into metres per
+    # vehicle with the local metres-per-pixel, so far-away vehicles count for less.
+    measurement_px: float = 1.5
+    max_measurement_std_m: float = 2.5  # beyond this a footprint says too little to be used
+    min_report_obs: int = 3  # a vehicle is reported once its velocity rests on this many fixes
 
 
 @dataclass
@@ -107,7 +112,9 @@ class CameraPipeline:
         return FrameResult(state, alerts, batch, tracks, self.records, measures, timing)
 
     # ------------------------------------------------------------------ stages
-    def _measure(self, tracks: list[Track], dets: list, fully_visible: np.ndarray) -> dict[int, np.ndarray]:
+    def _measure(
+        self, tracks: list[Track], dets: list, fully_visible: np.ndarray
+    ) -> dict[int, tuple[np.ndarray, np.ndarray]]:
         """3D boxes of the tracks matched this frame to a fully visible detection -> road centres."""
         todo = [
             tr
@@ -132,8 +139,11 @@ class CameraPipeline:
         bottoms = np.concatenate([b.corners[:4] for _, b in ok])
         fps = image_to_road(self.cal, bottoms).reshape(-1, 4, 2)
         good = np.all(np.isfinite(fps), axis=(1, 2))
-        out: dict[int, np.ndarray] = {}
-        for (tr, b), fp, g in zip(ok, fps, good, strict=True):
+        contact = road_to_image(self.cal, np.where(good[:, None], fps.mean(axis=1), 0.0))
+        std = road_noise_std(self.cal, contact, self.config.measurement_px)
+        good &= np.all(np.isfinite(std), axis=1) & (std[:, 0] <= self.config.max_measurement_std_m)
+        out: dict[int, tuple[np.ndarray, np.ndarray]] = {}
+        for (tr, b), fp, g, sd in zip(ok, fps, good, std, strict=True):
             if not g:
                 continue
             centre = fp.mean(axis=0)
@@ -143,10 +153,12 @@ class CameraPipeline:
             rec.footprint_rel = fp - centre
             rec.box3d = b
             rec.measured = True
-            out[tr.id] = centre
+            out[tr.id] = (centre, sd)
         return out
 
-    def _kinematics(self, tracks: list[Track], measured: dict[int, np.ndarray], t: float) -> VehicleBatch:
+    def _kinematics(
+        self, tracks: list[Track], measured: dict[int, tuple[np.ndarray, np.ndarray]], t: float
+    ) -> VehicleBatch:
         live = {tr.id for tr in tracks} | set(self.tracker_ids())
         gone = [i for i in self.records if i not in live]
         if gone:
@@ -155,9 +167,14 @@ class CameraPipeline:
                 del self.records[i]
         if measured:
             ids = np.fromiter(measured, dtype=np.int64, count=len(measured))
-            self.kinematics.update(ids, t, np.stack([measured[i] for i in ids.tolist()]))
+            xy = np.stack([measured[i][0] for i in ids.tolist()])
+            sd = np.stack([measured[i][1] for i in ids.tolist()])
+            self.kinematics.update(ids, t, xy, meas_std=sd)
         known = set(self.kinematics.ids.tolist())
         report = np.array([tr.id for tr in tracks if tr.id in known and tr.id in self.records], dtype=np.int64)
+        if report.size:
+            st = self.kinematics.state(report)
+            report = report[st.n_obs >= self.config.min_report_obs]
         if report.size == 0:
             return _empty_batch(self.horizons)
         st = self.kinematics.state(report)

@@ -38,7 +38,7 @@ def test_outputs_follow_the_formats(rear_end: tuple[Path, Path]) -> None:
     for car in system["cars"]:
         assert len(car["frames"]) == len(car["posX"]) == len(car["posY"]) >= 2
         assert car["frames"] == sorted(car["frames"])
-        assert 0 <= min(car["posX"]) and max(car["posX"]) < 960 and 0 <= min(car["posY"]) and max(car["posY"]) < 540
+        assert min(car["posX"]) >= 0 and max(car["posX"]) < 960 and min(car["posY"]) >= 0 and max(car["posY"]) < 540
         assert isinstance(car["speed_kmh"], float)
     states = [FrameState.model_validate_json(line) for line in (out / "states.jsonl").read_text().splitlines()]
     assert [s.frame for s in states] == list(range(len(states))) and len(states) == 16 * 25
@@ -72,7 +72,25 @@ def test_analyze_rejects_bad_input_clearly(tmp_path: Path, rear_end: tuple[Path,
     bad_cal.write_text(json.dumps({"vp1": [10, 10], "vp2": [20, 10], "pp": [480, 270], "scale": 1}))
     res = _cli("analyze", str(scene / "video.mp4"), "-c", str(bad_cal), "-o", str(tmp_path))
     assert res.returncode == 2 and ">= 0" in res.stderr
-    res = _cli("analyze", str(scene / "video.mp4"), "-c", str(scene / "calibration.json"), "-o", str(tmp_path), "--detector", "onnx")
+    res = _cli(
+        "analyze",
+        str(scene / "video.mp4"),
+        "-c",
+        str(scene / "calibration.json"),
+        "-o",
+        str(tmp_path),
+        "--detector",
+        "onnx",
+    )
     assert res.returncode == 2 and "--model" in res.stderr
-    res = _cli("analyze", str(scene / "video.mp4"), "-c", str(scene / "calibration.json"), "-o", str(tmp_path), "--roi", "[[1,2]]")
+    res = _cli(
+        "analyze",
+        str(scene / "video.mp4"),
+        "-c",
+        str(scene / "calibration.json"),
+        "-o",
+        str(tmp_path),
+        "--roi",
+        "[[1,2]]",
+    )
     assert res.returncode == 2 and "polygon" in res.stderr

@@ -103,7 +103,8 @@ def test_rear_end_contact_is_detected_once_and_updated_not_repeated():
     assert [a.update for a in crash] == list(range(len(crash)))
     first = crash[0]
     assert first.vehicles == [1, 2]
-    assert T_CONTACT <= first.t <= T_CONTACT + 0.5
+    # Reported once the impact signature (speed kept lost for impact_sustain_s) is in, not before contact.
+    assert T_CONTACT <= first.t <= T_CONTACT + 2.5
     assert first.measures["delta_v_kmh"] == pytest.approx(15 * 3.6)
     assert first.measures["impact_decel_mps2"] >= 4.5
     assert first.severity >= 0.6
@@ -414,7 +415,7 @@ def test_synthetic_crashes_are_predicted_half_a_second_ahead_and_detected(synth_
         assert pred[0].t <= c.t - 0.5, f"{scene}: predicted only {c.t - pred[0].t:.2f} s ahead"
         det = [a for a in of(alerts, "crash_detected") if a.vehicles == pair]
         assert det, f"{scene}: crash of {pair} at {c.t:.2f} s not detected"
-        assert c.t <= det[0].t <= c.t + 1.0
+        assert c.t <= det[0].t <= c.t + 2.5  # once the impact signature is sustained
         assert len({a.id for a in det}) == 1
         # the predicted place is near the true contact point (constant velocity overshoots a braking leader)
         assert math.dist(pred[0].location_m, c.location_m) < (6.0 if predict_acc else 10.0)
