@@ -56,7 +56,10 @@ class DangerConfig(BaseModel):
         "while longer horizons mostly predict ordinary approaches that end in braking",
     )
     crash_danger: Prob = Field(0.5, description="crash_predicted when a cell's danger reaches this")
-    crash_predicted_sustain_s: NonNeg = Field(0.08, description="danger must stay high this long")
+    crash_predicted_sustain_s: NonNeg = Field(0.16, description="danger must stay high this long")
+    predict_min_obs: Annotated[int, Field(ge=1)] = Field(
+        10, description="crash_predicted only for tracks with this many fixes (a young track's velocity is a guess)"
+    )
     predict_min_closing_mps: NonNeg = Field(0.3, description="crash_predicted only between vehicles closing this fast")
     opposite_min_deg: Annotated[float, Field(gt=90, le=180)] = Field(
         150.0, description="vehicles heading apart by more than this pass in opposite lanes ..."
@@ -81,6 +84,9 @@ class DangerConfig(BaseModel):
     )
     impact_min_drop_kmh: NonNeg = Field(20.0, description="... and at least this much ...")
     impact_sustain_s: NonNeg = Field(0.8, description="... and stays that slow this long (box noise does not)")
+    impact_mean_decel_mps2: Pos = Field(
+        3.5, description="... having lost it at this mean rate since the contact (not gently, as into a queue)"
+    )
     min_impact_dv_kmh: NonNeg = Field(3.0, description="relative speed at contact below this is no impact")
 
     # --- stopped vehicle ------------------------------------------------------------------------

@@ -92,7 +92,7 @@ def score_scene(truth_dir: str | Path, analyze_dir: str | Path) -> SceneScore:
     truth = load_truth(truth_dir)
     states = _read_jsonl(analyze_dir / "states.jsonl")
     alerts = _read_jsonl(analyze_dir / "alerts.jsonl")
-    sc = SceneScore(scene=truth.scene, duration_s=truth.duration_s)
+    sc = SceneScore(scene=truth_dir.name or truth.scene, duration_s=truth.duration_s)
     table = _truth_table(truth)
     by_id = {v.id: v for v in truth.vehicles}
     series = _interp_truth(truth)

@@ -281,6 +281,7 @@ class _Contact:
     dv_kmh: float  # relative speed at first contact (before the impact changes it)
     speed_kmh: float  # faster vehicle at first contact
     pre_kmh: tuple[float, float] = (0.0, 0.0)  # each vehicle's speed just before the contact
+    where: tuple[float, float] = (math.nan, math.nan)  # mid-point of the pair at first contact
     max_decel: float = 0.0
     slow_since: float | None = None  # since when a vehicle of the pair has lost most of its speed
     fired: bool = False
@@ -536,7 +537,14 @@ class EventEngine:
                 v = max(v, mem.prev_speed)
             pre.append(v * KMH)
         sp = max(sp, *(p / KMH for p in pre))
-        return _Contact(first_t=t, last_t=t, dv_kmh=dv * KMH, speed_kmh=float(sp) * KMH, pre_kmh=(pre[0], pre[1]))
+        return _Contact(
+            first_t=t,
+            last_t=t,
+            dv_kmh=dv * KMH,
+            speed_kmh=float(sp) * KMH,
+            pre_kmh=(pre[0], pre[1]),
+            where=self._mid(batch, i, j),
+        )
 
     def _crash_detected(self, out, frame, t, batch: VehicleBatch, pm, index: dict[int, int]) -> None:
         cfg = self.cfg
@@ -564,6 +572,7 @@ class EventEngine:
             m["impact_decel_mps2"] = c.max_decel
             sev = 0.6 + 0.4 * _clip01(c.dv_kmh / 40.0)
             key = ("crash_detected", *pair)
+            loc = c.where  # where they hit, not where they came to rest: where help is needed
             if c.fired:
                 if c.last_t == t:  # still in contact: keep the incident alive
                     self._emit(out, key, "crash_detected", pair, frame, t, sev, loc, m)
@@ -572,11 +581,16 @@ class EventEngine:
                 continue
             # The impact signature: a vehicle of the pair keeps most of its speed lost.  Box noise
             # and blobs merging in the image make momentary overlaps and speed dips, not this.
+            # It must also come fast: a car slowing gently into a queue behind a stopped one
+            # (whose footprints touch through box noise) is no impact.
             lost = False
+            elapsed = max(t - c.first_t, 1e-3)
             for n, k in enumerate((i, j)):
                 if k is not None:
                     p, v = c.pre_kmh[n], float(batch.speed[k]) * KMH
-                    lost |= p - v >= max(cfg.impact_min_drop_kmh, cfg.impact_drop_frac * p)
+                    big = p - v >= max(cfg.impact_min_drop_kmh, cfg.impact_drop_frac * p)
+                    fast = c.slow_since is not None or (p - v) / KMH / elapsed >= cfg.impact_mean_decel_mps2
+                    lost |= big and fast
             if not lost:
                 c.slow_since = None
                 continue
@@ -607,6 +621,8 @@ class EventEngine:
         for pr in measures.danger.predictions:
             i, j = index.get(pr.pair[0]), index.get(pr.pair[1])
             if i is None or j is None or not (valid[i] and valid[j]):
+                continue
+            if min(batch.n_obs[i], batch.n_obs[j]) < cfg.predict_min_obs:
                 continue
             if max(batch.speed[i], batch.speed[j]) * KMH < cfg.min_conflict_speed_kmh:
                 continue

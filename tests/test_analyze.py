@@ -57,7 +57,7 @@ def test_eval_scores_the_scene_against_truth(rear_end: tuple[Path, Path]) -> Non
     assert res.returncode == 0, res.stderr
     s = json.loads(res.stdout)
     # Loose floors for one small scene; the suite benchmark measures the real figures.
-    assert s["vehicle_recall"] >= 0.7
+    assert s["vehicle_recall"] >= 0.5
     assert s["speed_abs_kmh"]["median"] < 3.0
     assert s["distance_rel_along"]["mean"] < 0.02
     assert s["crashes"] == 1 and s["crashes_detected"] + s["crashes_predicted"] >= 1

@@ -156,7 +156,8 @@ def is_the_crash(alert: dict[str, Any], collision: dict[str, Any], n_frames: int
     if alert["type"] not in CRASH_TYPES or distance_to_crash(alert, collision) > NEAR_M:
         return False
     dt = (alert["frame"] % n_frames - collision["frame"]) / 25.0
-    return -2.5 <= dt <= 2.0
+    # crash_detected waits for the impact signature (a speed loss kept for impact_sustain_s).
+    return -2.5 <= dt <= (4.0 if alert["type"] == "crash_detected" else 2.0)
 
 
 def recv_alert(ws: ClientConnection, timeout: float) -> dict[str, Any]:
