@@ -62,18 +62,24 @@ def _vehicle_boxes(cal: Calibration, pos: np.ndarray) -> tuple[np.ndarray, list[
     pts = np.concatenate([pos, np.zeros((len(pos), 1))], axis=1)[:, None, :] + off[None]
     img = road_to_image(cal, pts.reshape(-1, 3)).reshape(len(pos), 8, 2)
     boxes = np.concatenate([img.min(axis=1), img.max(axis=1)], axis=1)
-    hulls = [cv2.convexHull(p.astype(np.float32)).reshape(-1, 2).astype(np.float64) for p in img]
+    hulls = [
+        cv2.convexHull(p.astype(np.float32)).reshape(-1, 2).astype(np.float64) if np.all(np.isfinite(p)) else p
+        for p in img
+    ]
     return boxes, hulls
 
 
-def per_frame_cost(cal: Calibration, n_vehicles: int, frames: int = 150) -> dict[str, float]:
+def per_frame_cost(cal: Calibration, n_vehicles: int, frames: int = 100) -> dict[str, float]:
     """ms per frame of tracker, kinematics and danger+events with n vehicles on 4 lanes."""
+    # Free flow on four lanes (two each way), 25 m headways, no wrap-around: every vehicle
+    # stays in view for the whole run, as a busy camera would see it.
     rng = np.random.default_rng(n_vehicles)
     lanes = np.array([9.3, 12.8, 17.3, 20.8])
-    lane = rng.integers(0, 4, n_vehicles)
+    lane = np.arange(n_vehicles) % 4
+    slot = np.arange(n_vehicles) // 4
     direction = np.where(lane < 2, 1.0, -1.0)
-    x0 = rng.uniform(15, 15 + 8 * n_vehicles / 4 * 1.2 + 40, n_vehicles)
-    speed = rng.uniform(18, 30, n_vehicles) * direction
+    speed = rng.uniform(22, 28, n_vehicles) * direction
+    x0 = np.where(direction > 0, 20.0 + 25.0 * slot, 20.0 + 25.0 * slot + 6.0 * frames * 0.04)
     tracker = Tracker(TrackerConfig(report_coasting=5))
     kin = RoadKinematics()
     cfg = DangerConfig()
@@ -85,10 +91,15 @@ def per_frame_cost(cal: Calibration, n_vehicles: int, frames: int = 150) -> dict
     for f in range(frames):
         t = f * dt
         x = x0 + speed * t
-        x = 15 + np.mod(x - 15, 8 * n_vehicles / 4 * 1.2 + 40)
         pos = np.column_stack([x, lanes[lane]])
         boxes, hulls = _vehicle_boxes(cal, pos)
-        dets = [Detection(box=b, score=0.9, cls="car", contour=h) for b, h in zip(boxes, hulls, strict=True)]
+        seen = np.all(np.isfinite(boxes), axis=1)  # a detector only reports what is in the picture
+        dets = [
+            Detection(box=b, score=0.9, cls="car", contour=h)
+            for b, h, ok in zip(boxes, hulls, seen, strict=True)
+            if ok
+        ]
+        pos = pos[seen]
         t0 = time.perf_counter()
         tracks = tracker.update(dets, t)
         t1 = time.perf_counter()

@@ -33,6 +33,7 @@ def main() -> None:
     ap.add_argument("--model", default=None)
     ap.add_argument("--exact", action="store_true", help="use the exact calibration instead of the noisy lines")
     ap.add_argument("--annotated", action="store_true", help="also write annotated videos")
+    ap.add_argument("--detector-option", action="append", default=[], help="KEY=VALUE passed to analyze")
     args = ap.parse_args()
     exe = [sys.executable, "-m", "crashcast"]
     truth = args.root / "truth"
@@ -60,6 +61,8 @@ def main() -> None:
         ]
         if args.model:
             cmd += ["--model", args.model]
+        for opt in args.detector_option:
+            cmd += ["--detector-option", opt]
         if args.annotated:
             cmd += ["--annotated", str(out / "annotated.mp4")]
         run(cmd)
@@ -68,6 +71,7 @@ def main() -> None:
     with ThreadPoolExecutor(max_workers=args.jobs) as pool:
         list(pool.map(analyse, scenes))
     res = subprocess.run([*exe, "eval", str(truth), str(args.root / "analyze")], capture_output=True, text=True)
+    (args.root / "analyze" / "eval.md").write_text(res.stdout)
     sys.stdout.write(res.stdout)
     sys.stderr.write(res.stderr)
     print(f"\ntotal {time.perf_counter() - t0:.0f} s; full summary in {args.root / 'analyze' / 'eval.json'}")

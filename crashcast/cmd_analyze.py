@@ -26,6 +26,9 @@ def analyze(
     annotated: Path | None = typer.Option(None, "--annotated", help="write an annotated video here (.mp4)"),
     max_frames: int | None = typer.Option(None, "--max-frames", min=1, help="stop after this many frames"),
     speed_limit: float | None = typer.Option(None, "--speed-limit", help="speed limit km/h (speeding alerts)"),
+    detector_option: list[str] = typer.Option(
+        [], "--detector-option", help="detector knob KEY=VALUE (repeatable; VALUE as JSON), e.g. work_width=960"
+    ),
     quiet: bool = typer.Option(False, "--quiet", "-q", help="no progress bar"),
 ) -> None:
     """Detect, track, measure, predict and warn over VIDEO; write system.json, states.jsonl,
@@ -54,6 +57,14 @@ def analyze(
     except (ValueError, OSError) as err:
         fail(str(err))
     opts: dict = {}
+    for item in detector_option:
+        key, sep, raw = item.partition("=")
+        if not sep or not key:
+            fail(f"--detector-option expects KEY=VALUE, got {item!r}")
+        try:
+            opts[key] = json.loads(raw)
+        except json.JSONDecodeError:
+            opts[key] = raw
     if detector == "onnx":
         if model is None:
             fail("--detector onnx needs --model PATH to an ONNX detection model")
