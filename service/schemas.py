@@ -7,20 +7,12 @@ arrays are used; these models are built only at the edges.
 
 from __future__ import annotations
 
-from typing import Literal
+from typing import Literal, get_args
 
 from pydantic import BaseModel, ConfigDict, Field
 
 XY = tuple[float, float]
 
-ALERT_TYPES = (
-    "close_following",
-    "conflict",
-    "crash_predicted",
-    "crash_detected",
-    "stopped_vehicle",
-    "speeding",
-)
 AlertType = Literal[
     "close_following",
     "conflict",
@@ -29,6 +21,7 @@ AlertType = Literal[
     "stopped_vehicle",
     "speeding",
 ]
+ALERT_TYPES: tuple[str, ...] = get_args(AlertType)
 
 
 class VehicleState(BaseModel):
