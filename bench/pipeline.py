@@ -95,9 +95,7 @@ def per_frame_cost(cal: Calibration, n_vehicles: int, frames: int = 100) -> dict
         boxes, hulls = _vehicle_boxes(cal, pos)
         seen = np.all(np.isfinite(boxes), axis=1)  # a detector only reports what is in the picture
         dets = [
-            Detection(box=b, score=0.9, cls="car", contour=h)
-            for b, h, ok in zip(boxes, hulls, seen, strict=True)
-            if ok
+            Detection(box=b, score=0.9, cls="car", contour=h) for b, h, ok in zip(boxes, hulls, seen, strict=True) if ok
         ]
         pos = pos[seen]
         t0 = time.perf_counter()
