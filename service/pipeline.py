@@ -45,6 +45,15 @@ class PipelineConfig:
     measurement_px: float = 1.5
     max_measurement_std_m: float = 2.5  # beyond this a footprint says too little to be used
     min_report_obs: int = 3  # a vehicle is reported once its velocity rests on this many fixes
+    # A vehicle does not change size: once a track has `dims_history` boxes, a box whose length
+    # or width strays from the track's median by more than this fraction (two blobs merged,
+    # a body cut by the shadow filter) is not measured.
+    dims_history: int = 5
+    dims_tolerance: float = 0.35
+    dims_floor_m: float = 0.8
+    # ... but never for long: blobs that stay merged (two cars stopped together after a crash)
+    # are measured again rather than left coasting on an old velocity.
+    dims_max_rejects: int = 4
 
 
 @dataclass
@@ -55,6 +64,8 @@ class VehicleRecord:
     box3d: Box3D | None = None
     contact_px: np.ndarray | None = None  # image point of the footprint centre (BrnoCompSpeed posX/posY)
     measured: bool = False  # measured this frame
+    dims: list[tuple[float, float]] = field(default_factory=list)  # recent (length, width), metres
+    size_rejects: int = 0  # boxes in a row refused for their size
 
 
 @dataclass
@@ -150,11 +161,30 @@ class CameraPipeline:
             rec = self.records.get(tr.id)
             if rec is None:
                 rec = self.records[tr.id] = VehicleRecord(footprint_rel=fp - centre)
+            if not self._plausible_size(rec, fp):
+                continue
             rec.footprint_rel = fp - centre
             rec.box3d = b
             rec.measured = True
             out[tr.id] = (centre, sd)
         return out
+
+    def _plausible_size(self, rec: VehicleRecord, fp: np.ndarray) -> bool:
+        """Whether footprint `fp` has the size this track has shown so far (and remember it)."""
+        cfg = self.config
+        size = np.ptp(fp, axis=0)  # road-aligned box: extent along and across the road
+        ok = True
+        if len(rec.dims) >= cfg.dims_history:
+            med = np.median(np.asarray(rec.dims), axis=0)
+            ok = bool(np.all(np.abs(size - med) <= np.maximum(cfg.dims_tolerance * med, cfg.dims_floor_m)))
+        if not ok and rec.size_rejects < cfg.dims_max_rejects:
+            rec.size_rejects += 1
+            return False
+        if not ok:
+            rec.dims = []  # the vehicle's outline has changed for good: learn it again
+        rec.size_rejects = 0
+        rec.dims = [*rec.dims[-(4 * cfg.dims_history - 1) :], (float(size[0]), float(size[1]))]
+        return True
 
     def _kinematics(
         self, tracks: list[Track], measured: dict[int, tuple[np.ndarray, np.ndarray]], t: float
