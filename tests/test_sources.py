@@ -123,6 +123,9 @@ def test_file_loop_keeps_media_time_increasing(tmp_path: Path) -> None:
     assert [f.index for f in frames] == list(range(25))
     assert [decode_counter(f.image) for f in frames] == [i % n for i in range(25)]
     assert [f.t for f in frames] == [i / fps for i in range(25)]
+    # Each restart is a new segment, so the worker starts its tracks afresh instead of seeing
+    # every vehicle jump back to where it was at the start of the file.
+    assert [f.segment for f in frames] == [i // n for i in range(25)]
 
 
 def test_realtime_file_under_a_slow_consumer_drops_and_counts(tmp_path: Path) -> None:

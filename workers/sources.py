@@ -58,6 +58,7 @@ class Frame:
     index: int  # frame number: media frame index for files (continues across loops), capture count for live
     t: float  # seconds: media time for files, wall-clock capture time (unix) for live sources
     captured_at: float  # unix time the reader got the frame (frame age is measured from here)
+    segment: int = 0  # bumped where the pictures jump (a looping file restarts): state must not carry over
 
 
 @dataclass(frozen=True)
@@ -175,6 +176,7 @@ class VideoSource:
         self._last_frame_time: float | None = None
         self._media_fps: float | None = None
         self._media_index = 0  # file frames handed out so far (continues across loops)
+        self._segment = 0  # loops of a file so far
         # Live timestamps: wall-clock time, but never decreasing (the pipeline's kinematics need
         # that), so it runs on the monotonic clock anchored to the wall clock and follows the wall
         # clock only when that jumps forward.
@@ -352,6 +354,7 @@ class VideoSource:
                 break
             if self.kind == "file":
                 if outcome == "eof" and opts.loop:
+                    self._segment += 1
                     if self._pass_frames == 0:  # an empty or unreadable file: do not spin
                         self._failed_opens += 1
                         self._set(gen, "error", f"video file {self.target!r} has no readable frames")
@@ -409,7 +412,7 @@ class VideoSource:
             self._pass_frames += 1
             backoff.reset()
             if fps is not None:
-                frame = Frame(image, self._media_index, self._media_index / fps, now)
+                frame = Frame(image, self._media_index, self._media_index / fps, now, self._segment)
                 self._media_index += 1
             else:
                 frame = Frame(image, self._captured, now, now)

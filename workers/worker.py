@@ -258,6 +258,7 @@ class CameraRunner:
         self.config: CameraConfig | None = None
         self.version: int | None = None
         self.processor: Processor | None = None
+        self._segment = 0  # the source's segment (see Frame.segment) the processor has seen
         self.source: VideoSource | None = None
         self.error: str | None = None
         self.deleted = False
@@ -396,6 +397,14 @@ class CameraRunner:
         if source is None:
             self._stop.wait(self.options.config_poll_s)
         self._check_config()
+        if frame is not None and frame.segment != self._segment and self.config is not None:
+            # A looping file jumped back to its start: vehicles would seem to teleport, so the
+            # tracks and kinematics start afresh (same config, new processor).
+            self._segment = frame.segment
+            try:
+                self.processor = self.factory(self.config)
+            except Exception as err:  # keep the old one; the config was already reported good
+                log.warning("camera %s: cannot restart the pipeline after a loop: %s", self.cam_id, err)
         if frame is not None and self.processor is not None:
             t0 = time.perf_counter()
             try:
