@@ -87,6 +87,7 @@ class DangerConfig(BaseModel):
     impact_mean_decel_mps2: Pos = Field(
         3.5, description="... having lost it at this mean rate since the contact (not gently, as into a queue)"
     )
+    crash_site_m: NonNeg = Field(20.0, description="crashes this close to an open crash incident update it")
     min_impact_dv_kmh: NonNeg = Field(3.0, description="relative speed at contact below this is no impact")
 
     # --- stopped vehicle ------------------------------------------------------------------------

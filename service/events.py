@@ -282,6 +282,7 @@ class _Contact:
     speed_kmh: float  # faster vehicle at first contact
     pre_kmh: tuple[float, float] = (0.0, 0.0)  # each vehicle's speed just before the contact
     where: tuple[float, float] = (math.nan, math.nan)  # mid-point of the pair at first contact
+    key: tuple | None = None  # the crash incident it reports to (one per crash site)
     max_decel: float = 0.0
     slow_since: float | None = None  # since when a vehicle of the pair has lost most of its speed
     fired: bool = False
@@ -323,6 +324,7 @@ class EventEngine:
         self._vehicles: dict[int, _Vehicle] = {}
         self._contacts: dict[tuple[int, int], _Contact] = {}
         self._incidents: dict[tuple, _Incident] = {}
+        self._sites: dict[tuple, tuple[float, float]] = {}  # open crash incidents -> where
         self._records: dict[str, ConflictRecord] = {}
         self._timers = _Sustain(self.cfg.grace_s)
         self._t_last = -math.inf
@@ -571,7 +573,7 @@ class EventEngine:
             m["delta_v_kmh"] = c.dv_kmh
             m["impact_decel_mps2"] = c.max_decel
             sev = 0.6 + 0.4 * _clip01(c.dv_kmh / 40.0)
-            key = ("crash_detected", *pair)
+            key = c.key or ("crash_detected", *pair)
             loc = c.where  # where they hit, not where they came to rest: where help is needed
             if c.fired:
                 if c.last_t == t:  # still in contact: keep the incident alive
@@ -597,7 +599,20 @@ class EventEngine:
             c.slow_since = t if c.slow_since is None else c.slow_since
             if t - c.slow_since + 1e-9 >= cfg.impact_sustain_s:
                 c.fired = True
+                c.key = key = self._crash_site(key, loc, t)
                 self._emit(out, key, "crash_detected", pair, frame, t, sev, loc, m)
+
+    def _crash_site(self, key: tuple, loc: tuple[float, float], t: float) -> tuple:
+        """One incident per crash site: vehicles piling into an open crash nearby update it."""
+        cfg = self.cfg
+        for k, site in list(self._sites.items()):
+            inc = self._incidents.get(k)
+            if inc is None or t - inc.last_t > cfg.incident_close_s:
+                del self._sites[k]
+            elif math.hypot(loc[0] - site[0], loc[1] - site[1]) <= cfg.crash_site_m:
+                return k
+        self._sites[key] = loc
+        return key
 
     def _close_following(self, out, frame, t, batch: VehicleBatch, pm, valid: np.ndarray) -> None:
         cfg = self.cfg

@@ -95,6 +95,26 @@ def steady(t: float) -> list[tuple[float, ...]]:
 # --------------------------------------------------------------------------- crashes
 
 
+def pile_up(t: float) -> list[tuple[float, ...]]:
+    """The rear-end above, then a third car at 20 m/s runs into the wreck at 4.5 s and stops dead."""
+    rows = rear_end(t)
+    x1 = rows[0][1]
+    t_hit, x_hit = 4.5, 59.7 - L + 0.3 - L  # where car 3's front meets car 1's rear once both stand
+    if t < t_hit:
+        rows.append((3, x_hit - 20 * (t_hit - t), 0, 20, 0, 0, 0))
+    else:
+        tau = min(t - t_hit, 1 / 3)
+        rows.append((3, min(x_hit + 20 * tau - 30 * tau**2, x1 - 0.5), 0, max(0.0, 20 - 60 * (t - t_hit)), 0, 0, 0))
+    return rows
+
+
+def test_a_pile_up_at_a_crash_site_updates_that_crash_not_a_new_one():
+    alerts, _ = run(pile_up, 8.0)
+    crash = of(alerts, "crash_detected")
+    assert len({a.id for a in crash}) == 1, [(a.id, a.t, a.vehicles) for a in crash]
+    assert crash[0].vehicles == [1, 2]
+
+
 def test_rear_end_contact_is_detected_once_and_updated_not_repeated():
     alerts, _ = run(rear_end, 6.0)
     crash = of(alerts, "crash_detected")
