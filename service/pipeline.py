@@ -189,8 +189,7 @@ class CameraPipeline:
     def _kinematics(
         self, tracks: list[Track], measured: dict[int, tuple[np.ndarray, np.ndarray]], t: float
     ) -> VehicleBatch:
-        live = {tr.id for tr in tracks} | set(self.tracker_ids())
-        gone = [i for i in self.records if i not in live]
+        gone = [i for i in self.tracker.removed_ids if i in self.records]
         if gone:
             self.kinematics.forget(gone)
             for i in gone:
@@ -204,14 +203,15 @@ class CameraPipeline:
         report = np.array([tr.id for tr in tracks if tr.id in known and tr.id in self.records], dtype=np.int64)
         if report.size:
             st = self.kinematics.state(report)
-            report = report[st.n_obs >= self.config.min_report_obs]
+            keep = st.n_obs >= self.config.min_report_obs
+            report = report[keep]
         if report.size == 0:
             return _empty_batch(self.horizons)
-        st = self.kinematics.state(report)
-        mean, cov = self.kinematics.predict(self.horizons, report)
-        # Coasting vehicles are reported where the filter expects them now, not where last seen.
-        now_mean, _ = self.kinematics.predict([1e-9], report)
-        pos = now_mean[:, 0, :]
+        st = self.kinematics.state(report) if not keep.all() else st
+        # One prediction call: horizon 0 places coasting vehicles where the filter expects
+        # them now (not where last seen), the rest are the danger horizons.
+        mean, cov = self.kinematics.predict(np.concatenate([[0.0], self.horizons]), report)
+        pos, mean, cov = mean[:, 0, :], mean[:, 1:], cov[:, 1:]
         fp = np.stack([self.records[i].footprint_rel for i in report.tolist()]) + pos[:, None, :]
         cls_of = {tr.id: tr.cls for tr in tracks}
         return VehicleBatch(
@@ -227,9 +227,6 @@ class CameraPipeline:
             horizons=self.horizons,
             n_obs=st.n_obs,
         )
-
-    def tracker_ids(self) -> list[int]:
-        return [tr.id for tr in self.tracker.live_tracks()]
 
     def _frame_state(self, frame_idx: int, t: float, batch: VehicleBatch, tracks: list[Track]) -> FrameState:
         boxes = {tr.id: tr.box for tr in tracks}
