@@ -14,7 +14,7 @@ from scipy.optimize import linear_sum_assignment
 from service.detect import DetectorError, make_detector
 from service.detect.motion import MotionDetector
 from service.detect.onnx_models import box_iou
-from service.detect.toyscene import render_toy_scene
+from service.detect.toyscene import ToyVehicle, default_vehicles, render_toy_scene
 from service.types import Detection
 
 DATA = Path(__file__).resolve().parents[2] / "shared" / "data"
@@ -210,18 +210,21 @@ def test_factory_and_options() -> None:
 # -- the synthetic world ------------------------------------------------------------------------------------
 
 
-def test_synthetic_world_scene(tmp_path: Path) -> None:
-    """`service.synth`'s steady scene at 960x540: isolated, fully visible vehicles of a measurable size."""
+@pytest.fixture(scope="module")
+def synth_world(tmp_path_factory: pytest.TempPathFactory) -> tuple[Path, object]:
     synth = pytest.importorskip("service.synth")
+    out = tmp_path_factory.mktemp("steady")
     spec = synth.make_scene("steady", seed=5, duration=8, width=960, height=540)
-    result = synth.render_scene(spec, tmp_path, progress=False)
-    truth = result.truth
+    return out, synth.render_scene(spec, out, progress=False).truth
+
+
+def _score_synth(det: MotionDetector, video: Path, truth) -> Score:
+    """Isolated, fully visible vehicles of a measurable size."""
     per_frame: dict[int, list] = {}
     for v in truth.vehicles:
         for k, f in enumerate(v.frame):
             per_frame.setdefault(f, []).append((v.image_box[k], v.fully_visible[k]))
-    det = MotionDetector()
-    cap = cv2.VideoCapture(str(tmp_path / "video.mp4"))
+    cap = cv2.VideoCapture(str(video))
     sc = Score()
     f = 0
     while True:
@@ -241,11 +244,20 @@ def test_synthetic_world_scene(tmp_path: Path) -> None:
             score_frame(sc, dets, tb, scored)
         f += 1
     cap.release()
-    assert f == spec.n_frames and sc.tp + sc.fn > 40
+    return sc
+
+
+def test_synthetic_world_scene(synth_world) -> None:
+    """`service.synth`'s steady scene at 960x540: isolated, fully visible vehicles of a measurable size."""
+    out, truth = synth_world
+    sc = _score_synth(MotionDetector(), out / "video.mp4", truth)
+    assert sc.tp + sc.fn > 40
     assert sc.recall >= 0.9, (sc.recall, sc.tp, sc.fn)
     assert sc.precision >= 0.95, (sc.precision, sc.fp)
     err = np.array(sc.box_err)
-    assert np.median(np.abs(err), axis=0).max() <= 2.0
+    # The learnt shadow band hands a blurred edge's faint rim back to the vehicle (MOG2 alone called it
+    # shadow and cut dark bodies with it): near boxes are about a pixel larger a side.
+    assert np.median(np.abs(err), axis=0).max() <= 3.0
 
 
 # -- real videos ----------------------------------------------------------------------------------------------
@@ -276,3 +288,33 @@ def test_real_video_smoke(video: Path) -> None:
     assert len(counts) > 25
     counts_a = np.array(counts)
     assert (counts_a > 0).mean() >= 0.8 and 0.8 <= counts_a.mean() <= 25, (video.name, counts_a.mean())
+
+
+def test_grey_bodies_darker_than_the_road_are_not_shadow() -> None:
+    """Grey vehicles whose faces are darker than the asphalt pass MOG2's per-pixel shadow test (darker, same
+    chromaticity); the learnt cast-shadow band (the shadow's one ratio) keeps their bodies in the blob."""
+    rng = np.random.default_rng(11)
+    greys = [
+        ToyVehicle(v.lane_y, v.speed, v.start_s, v.length, v.height, v.depth, (g, g, g))
+        for v, g in zip(default_vehicles(8.0, seed=4), rng.integers(40, 90, size=200).tolist(), strict=False)
+    ]
+    runs = {
+        "learnt": MotionDetector(),
+        "mog2": MotionDetector(learn_shadows=False),
+    }
+    scores = {k: Score() for k in runs}
+    for frame, t, truths in render_toy_scene(W, H, duration_s=8.0, fps=FPS, seed=4, vehicles=greys):
+        tb = np.array([tr.box for tr in truths]).reshape(-1, 4)
+        scored = np.array([tr.fully_visible for tr in truths], bool)
+        for k, det in runs.items():
+            dets = det.detect(frame, t)
+            if t >= SCORED_FROM_S:
+                score_frame(scores[k], dets, tb, scored)
+    learnt, mog2 = scores["learnt"], scores["mog2"]
+    assert learnt.tp + learnt.fn > 100
+    assert runs["learnt"].shadows.band is not None  # the toy sun's shadow (ratio 0.55) was found
+    # Faces whose ratio to the road is the shadow's own (0.55) stay lost: no per-pixel test can tell them.
+    assert learnt.recall > mog2.recall + 0.25, (learnt.recall, mog2.recall)
+    assert learnt.precision > mog2.precision + 0.25, (learnt.precision, mog2.precision)  # fewer broken blobs
+    err = np.abs(np.array(learnt.box_err))
+    assert np.median(err, axis=0).max() <= 3.0

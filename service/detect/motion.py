@@ -1,8 +1,10 @@
 """Background-subtraction vehicle detector for fixed cameras (the zero-weights default).
 
 Per frame: shrink to `work_width` (640 px by default), run OpenCV's MOG2 (or KNN) with shadow detection,
-drop the shadow label (127), clean the mask with an opening (noise) and a small closing (holes, windows),
-and take each external contour as one vehicle; ragged, hollow blobs (solidity under `min_solidity`: edge
+drop the shadow label (127) where it is the scene's cast shadow (`learn_shadows`: MOG2's per-pixel test
+also takes grey bodies darker than the asphalt for shadow; `service.detect.shadow_model` learns the
+scene's one shadow ratio and hands the other candidates touching a blob back to it), clean the mask
+with an opening (noise) and a small closing (holes, windows), and take each external contour as one vehicle; ragged, hollow blobs (solidity under `min_solidity`: edge
 flicker of a shaking camera, foliage) are dropped.  Contours are scaled back to full resolution.
 
 Optionally (`refine=True`) each outline is redrawn at full resolution inside its box: the frame is compared
@@ -30,10 +32,12 @@ import cv2
 import numpy as np
 
 from service.detect.base import DetectorError, check_frame
+from service.detect.shadow_model import ShadowModel
 from service.types import VEHICLE_CLASSES, Detection
 
 SizeToClass = Callable[[np.ndarray, float], str]
 SETTLE_ABSORB_S = 1.5  # absorption time (s) right after the seeding
+LIGHTING_TOLERANCE = 0.06  # candidates within this of the whole frame's brightness ratio are lighting
 
 
 def _shrink(frame: np.ndarray, ww: int, wh: int) -> np.ndarray:
@@ -74,6 +78,7 @@ class MotionDetector:
         var_threshold: float = 10.0,
         detect_shadows: bool = True,
         shadow_threshold: float = 0.5,
+        learn_shadows: bool = True,
         warmup_s: float = 2.0,
         max_seed_frames: int = 25,
         min_area: float | None = None,
@@ -105,6 +110,7 @@ class MotionDetector:
         self.var_threshold = float(var_threshold)
         self.detect_shadows = bool(detect_shadows)
         self.shadow_threshold = float(shadow_threshold)
+        self.learn_shadows = bool(learn_shadows)
         self.warmup_s = float(warmup_s)
         self.max_seed_frames = max(1, int(max_seed_frames))
         self.min_area = None if min_area is None else float(min_area)  # None: max(80, 2.5e-4 * frame area)
@@ -133,6 +139,7 @@ class MotionDetector:
             )
             sub.setShadowThreshold(self.shadow_threshold)
         self._sub = sub
+        self.shadows = ShadowModel(min_ratio=self.shadow_threshold)
         self._t0: float | None = None
         self._t_prev: float | None = None
         self.noise_sigma = 2.0  # grey levels; measured at the end of the warm-up
@@ -217,6 +224,8 @@ class MotionDetector:
         if self._seed(small, float(t)):
             return []
         fg = self._sub.apply(small, learningRate=rate)
+        if self.detect_shadows and self.learn_shadows:
+            self._reclassify_shadows(fg, small, float(t))
         _, mask = cv2.threshold(fg, 200, 255, cv2.THRESH_BINARY)  # 127 = shadow, 255 = foreground
         if cv2.countNonZero(mask) > self.relearn_fraction * mask.size:  # lighting jump: re-seed, report nothing
             self._t0 = float(t)
@@ -231,10 +240,8 @@ class MotionDetector:
         contours = [c for c in contours if cv2.contourArea(c) >= min_area_work]
         if not contours:
             return []
-        if self.refine and (self._bg is None or self._bg_age >= self.background_every):
-            self._bg = self._sub.getBackgroundImage()
-            self._bg_age = 0
-        self._bg_age += 1
+        if self.refine:
+            self._background()
         out: list[Detection] = []
         for c in contours:
             det = self._refined(frame, small.shape, c, sx, sy) if self.refine and self._bg is not None else None
@@ -244,6 +251,52 @@ class MotionDetector:
         return [d for d in out if d.score >= self.min_solidity and _extent(d) >= self.min_extent]
 
     # -- helpers ----------------------------------------------------------------------------------------
+
+    def _background(self) -> np.ndarray:
+        """The model's background image, refreshed every `background_every` calls (it changes slowly)."""
+        if self._bg is None or self._bg_age >= self.background_every:
+            self._bg = self._sub.getBackgroundImage()
+            self._bg_age = 0
+        self._bg_age += 1
+        return self._bg
+
+    def _reclassify_shadows(self, fg: np.ndarray, small: np.ndarray, t: float) -> None:
+        """Shadow candidates (127) outside the scene's learnt cast-shadow band become foreground (in place)."""
+        ys, xs = np.nonzero(fg == 127)
+        if ys.size == 0:
+            self.shadows.update(np.zeros(0), t)
+            return
+        bg = self._background()
+        num = small[ys, xs].astype(np.float32).sum(axis=1) + 3.0
+        den = bg[ys, xs].astype(np.float32).sum(axis=1) + 3.0
+        ratio = num / den
+        self.shadows.update(ratio, t)
+        shadow = self.shadows.is_shadow(ratio)
+        band = self.shadows.band
+        if band is not None and shadow.any():
+            # The penumbra (and the anti-aliased rim) lies between the shadow and the lit road: lighter than
+            # the shadow, next to it.  Without this rule it stays glued to the vehicle as a one-pixel halo.
+            core = np.zeros(fg.shape, np.uint8)
+            core[ys[shadow], xs[shadow]] = 1
+            near = cv2.dilate(core, np.ones((3, 3), np.uint8))[ys, xs].astype(bool)
+            shadow |= near & (ratio >= band.lo)
+        # A global lighting change (exposure, a cloud) makes the whole road a shade darker: candidates at the
+        # frame's overall ratio are that, not bodies.  And a body is part of a vehicle: only candidates
+        # connected to true foreground are taken in.
+        step = max(1, int(math.sqrt(small.shape[0] * small.shape[1] / 4000)))
+        g_num = small[::step, ::step].astype(np.float32).sum(axis=2) + 3.0
+        g_den = bg[::step, ::step].astype(np.float32).sum(axis=2) + 3.0
+        overall = float(np.median(g_num / g_den))
+        body = ~shadow & (np.abs(ratio / overall - 1.0) > LIGHTING_TOLERANCE)
+        if not body.any():
+            return
+        grown = (fg == 255).astype(np.uint8)
+        grown[ys[body], xs[body]] = 2
+        n, labels = cv2.connectedComponents((grown > 0).astype(np.uint8), connectivity=8)
+        has_fg = np.zeros(n, bool)
+        has_fg[labels[grown == 1]] = True
+        body &= has_fg[labels[ys, xs]]
+        fg[ys[body], xs[body]] = 255
 
     def _clean(self, mask: np.ndarray, ww: int) -> np.ndarray:
         k_open = self.open_px
