@@ -4,8 +4,9 @@ Per frame: shrink to `work_width` (640 px by default), run OpenCV's MOG2 (or KNN
 drop the shadow label (127) where it is the scene's cast shadow (`learn_shadows`: MOG2's per-pixel test
 also takes grey bodies darker than the asphalt for shadow; `service.detect.shadow_model` learns the
 scene's one shadow ratio and hands the other candidates touching a blob back to it), clean the mask
-with an opening (noise) and a small closing (holes, windows), and take each external contour as one vehicle; ragged, hollow blobs (solidity under `min_solidity`: edge
-flicker of a shaking camera, foliage) are dropped.  Contours are scaled back to full resolution.
+with an opening (noise) and a small closing (holes, windows), and take each external contour as one
+vehicle; ragged, hollow blobs (solidity under `min_solidity`: edge flicker of a shaking camera, foliage)
+are dropped.  Contours are scaled back to full resolution.
 
 Optionally (`refine=True`) each outline is redrawn at full resolution inside its box: the frame is compared
 with the model's background image (upsampled) and shadow-coloured pixels (darker than the background by a
