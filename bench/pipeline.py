@@ -26,7 +26,7 @@ from service.events import EventEngine
 from service.geometry import road_to_image
 from service.kinematics import RoadKinematics
 from service.pipeline import DANGER_HORIZONS
-from service.safety import VehicleBatch
+from service.safety import batch_from_state
 from service.tracking import Tracker, TrackerConfig
 from service.types import Detection
 
@@ -86,6 +86,7 @@ def per_frame_cost(cal: Calibration, n_vehicles: int, frames: int = 100) -> dict
     analyzer = DangerAnalyzer(cfg)
     events = EventEngine(cfg, analyzer=analyzer)
     horizons = np.asarray(DANGER_HORIZONS)
+    rel = np.array([[2.25, 0.9], [-2.25, 0.9], [-2.25, -0.9], [2.25, -0.9]])  # 4.5 x 1.8 m footprint
     cost = {"track": 0.0, "kinematics": 0.0, "danger": 0.0}
     dt = 0.04
     for f in range(frames):
@@ -106,31 +107,11 @@ def per_frame_cost(cal: Calibration, n_vehicles: int, frames: int = 100) -> dict
         meas = det_of >= 0
         if meas.any():
             kin.update(ids[meas], t, pos[det_of[meas]])
-        known = np.array([i for i in ids.tolist() if i in set(kin.ids.tolist())], dtype=np.int64)
-        if known.size:
-            st = kin.state(known)
-            mean, cov = kin.predict(horizons, known)
+        known = ids[np.isin(ids, kin.ids)]
+        # As the pipeline builds it: one state and one prediction call (horizon 0 included).
+        batch = batch_from_state(kin, known, np.broadcast_to(rel, (len(known), 4, 2)), ["car"] * len(known), horizons)
         t2 = time.perf_counter()
-        if known.size:
-            fp = np.stack(
-                [
-                    st.pos[k] + np.array([[2.25, 0.9], [-2.25, 0.9], [-2.25, -0.9], [2.25, -0.9]])
-                    for k in range(len(known))
-                ]
-            )
-            batch = VehicleBatch(
-                ids=known,
-                cls=np.array(["car"] * len(known)),
-                pos=st.pos,
-                vel=st.vel,
-                acc=st.acc,
-                speed=st.speed,
-                footprint=fp,
-                pred_mean=mean,
-                pred_cov=cov,
-                horizons=horizons,
-                n_obs=st.n_obs,
-            )
+        if len(batch):
             measures = analyzer.update(f, t, batch)
             events.step(f, t, batch, measures)
         t3 = time.perf_counter()

@@ -87,6 +87,16 @@ class DangerConfig(BaseModel):
     impact_mean_decel_mps2: Pos = Field(
         3.5, description="... having lost it at this mean rate since the contact (not gently, as into a queue)"
     )
+    contact_min_obs: Annotated[int, Field(ge=1)] = Field(
+        5,
+        description="a contact counts between tracks with at least this many fixes each (a new track's velocity"
+        " is still its prior, and a blob splitting in two makes a 'contact' at once)",
+    )
+    impact_rel_speed_frac: Annotated[float, Field(gt=0, le=1)] = Field(
+        0.35,
+        description="a pair whose relative speed after contact stays above this fraction of the one at contact"
+        " (and, unless head-on, above the speed either lost) went past each other (an image overlap): no crash",
+    )
     crash_site_m: NonNeg = Field(20.0, description="crashes this close to an open crash incident update it")
     min_impact_dv_kmh: NonNeg = Field(3.0, description="relative speed at contact below this is no impact")
 

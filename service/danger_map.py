@@ -10,7 +10,9 @@ danger of a cell is the probability that two or more vehicles occupy it:
 
 evaluated in the log domain with certain occupancy (p = 1) counted apart, so it stays exact where
 footprints are sharp.  Only vehicles whose windows overlap another's can make danger, so only
-they are rasterised: the cost follows the close pairs, not the traffic.
+they are rasterised: the cost follows the close pairs, not the traffic.  For the same reason a
+two-vehicle group's danger is evaluated only where its two windows intersect, and a footprint's
+raster only around its bounding box; both give exactly the numbers the whole windows would.
 """
 
 from __future__ import annotations
@@ -83,11 +85,11 @@ def combine_danger(p: np.ndarray, axis: int = 0) -> np.ndarray:
 def _danger_from_sums(c1: np.ndarray, log0: np.ndarray, ratio: np.ndarray) -> np.ndarray:
     # c1 certain occupants; log0 = Σ log(1-p) and ratio = Σ p/(1-p) over the uncertain ones:
     # P0 = e^log0, P1 = e^log0·ratio, so D = 1 - e^log0·(1 + ratio) = -expm1(log0) - e^log0·ratio.
-    e = np.exp(log0)
-    d_none = -np.expm1(log0) - e * ratio
     d_one = -np.expm1(log0)
-    d = np.where(c1 >= 2, 1.0, np.where(c1 == 1, d_one, d_none))
-    return np.clip(d, 0.0, 1.0)
+    d = d_one - np.exp(log0) * ratio  # d_none
+    np.copyto(d, d_one, where=c1 == 1)
+    d[c1 >= 2] = 1.0
+    return np.clip(d, 0.0, 1.0, out=d)
 
 
 def _window_bounds(fp: np.ndarray, cov: np.ndarray, cfg: DangerConfig) -> tuple[np.ndarray, np.ndarray]:
@@ -133,9 +135,6 @@ def occupancy_windows(
     i0 = ilo - slack // 2
     if m == 0:
         return np.zeros((0, rows, cols)), i0
-    cx = ((i0[:, 0:1] + np.arange(cols)[None, :] + 0.5) * c)[:, None, :]  # (M, 1, cols)
-    cy = ((i0[:, 1:2] + np.arange(rows)[None, :] + 0.5) * c)[:, :, None]  # (M, rows, 1)
-    raster = inside_convex(fp, cx, cy).astype(np.float64)  # (M, rows, cols)
     ky = np.fft.fftfreq(rows, d=c)[None, :, None]
     kx = np.fft.rfftfreq(cols, d=c)[None, None, :]
     sxx, sxy, syy = (
@@ -144,11 +143,85 @@ def occupancy_windows(
         cov[:, 1, 1][:, None, None],
     )
     gauss = np.exp(-2.0 * np.pi**2 * (sxx * kx**2 + 2.0 * sxy * kx * ky + syy * ky**2))
-    p = scipy.fft.irfft2(scipy.fft.rfft2(raster, axes=(1, 2)) * gauss, s=(rows, cols), axes=(1, 2))
+    p = scipy.fft.irfft2(_raster_spectra(fp, i0, rows, cols, c) * gauss, s=(rows, cols), axes=(1, 2))
     # FFT round-off (~1e-16) is no occupancy: snap it so that sharp footprints stay exactly 0 / 1.
     p[p < 1e-12] = 0.0
     p[p > _ONE] = 1.0
     return p, i0
+
+
+def _strictly_convex(fp: np.ndarray) -> np.ndarray:
+    """Whether each quadrangle (M, 4, 2) turns the same way, not straight, at all four corners."""
+    nxt = [1, 2, 3, 0]
+    e = fp[:, nxt] - fp
+    en = e[:, nxt]
+    turn = e[:, :, 0] * en[:, :, 1] - e[:, :, 1] * en[:, :, 0]
+    return np.all(turn > 0, axis=1) | np.all(turn < 0, axis=1)
+
+
+def _raster_band(
+    fp: np.ndarray, i0: np.ndarray, rows: int, cols: int, c: float
+) -> tuple[np.ndarray, np.ndarray, np.ndarray] | None:
+    """Footprints (M, 4, 2) rasterised (cell centres inside) around their bounding boxes in windows (rows, cols).
+
+    Returns (sub, ox, oy): ``sub`` (M, bh, bw) the cells of each window from column ``ox``, row
+    ``oy`` on; every cell outside is empty.  A footprint covers a few cells of its window, so only
+    its bounding box (padded by two cells) is tested: a cell centre beyond it lies outside a
+    strictly convex quadrangle by far more than any round-off, so the cells are exactly those the
+    whole-window test finds.  None for degenerate or non-convex quadrangles, where that fails.
+    """
+    m = len(fp)
+    if m == 0 or not np.all(_strictly_convex(fp)):
+        return None
+    pad = 2
+    blo = np.floor(fp.min(axis=1) / c).astype(np.int64) - i0 - pad  # window-local cell (ix, iy)
+    bhi = np.floor(fp.max(axis=1) / c).astype(np.int64) - i0 + pad + 1
+    bw, bh = (bhi - blo).max(axis=0)
+    if bw >= cols or bh >= rows:
+        return None
+    ox = np.clip(blo[:, 0], 0, cols - bw)
+    oy = np.clip(blo[:, 1], 0, rows - bh)
+    # Same cell-centre arithmetic as the whole-window test, (integer index + 0.5) * c.
+    cx = ((i0[:, 0:1] + ox[:, None] + np.arange(bw)[None, :] + 0.5) * c)[:, None, :]  # (M, 1, bw)
+    cy = ((i0[:, 1:2] + oy[:, None] + np.arange(bh)[None, :] + 0.5) * c)[:, :, None]  # (M, bh, 1)
+    return inside_convex(fp, cx, cy), ox, oy
+
+
+def _raster_windows(fp: np.ndarray, i0: np.ndarray, rows: int, cols: int, c: float) -> np.ndarray:
+    """Footprints (M, 4, 2) rasterised (cell centres inside) on their windows (M, rows, cols) at lattice ``i0``."""
+    band = _raster_band(fp, i0, rows, cols, c)
+    if band is None:
+        cx = ((i0[:, 0:1] + np.arange(cols)[None, :] + 0.5) * c)[:, None, :]  # (M, 1, cols)
+        cy = ((i0[:, 1:2] + np.arange(rows)[None, :] + 0.5) * c)[:, :, None]  # (M, rows, 1)
+        return inside_convex(fp, cx, cy).astype(np.float64)
+    sub, ox, oy = band
+    bh, bw = sub.shape[1:]
+    raster = np.zeros((len(fp), rows, cols))
+    for k, (x0, y0) in enumerate(zip(ox.tolist(), oy.tolist(), strict=True)):
+        raster[k, y0 : y0 + bh, x0 : x0 + bw] = sub[k]
+    return raster
+
+
+def _raster_spectra(fp: np.ndarray, i0: np.ndarray, rows: int, cols: int, c: float) -> np.ndarray:
+    """``rfft2`` (M, rows, cols // 2 + 1) of the footprints' window rasters.
+
+    rfft2 is a real transform along the rows followed by a complex one along the columns; the
+    rows outside a footprint's band are empty and so are their transforms, so only the band's rows
+    are transformed (the same numbers: each row's transform does not depend on the others).
+    """
+    band = _raster_band(fp, i0, rows, cols, c)
+    if band is None:
+        return scipy.fft.rfft2(_raster_windows(fp, i0, rows, cols, c), axes=(1, 2))
+    sub, ox, oy = band
+    m, bh, bw = sub.shape
+    rows_in = np.zeros((m, bh, cols))
+    for k, x0 in enumerate(ox.tolist()):
+        rows_in[k, :, x0 : x0 + bw] = sub[k]
+    part = scipy.fft.rfft(rows_in, axis=2)
+    spec = np.zeros((m, rows, cols // 2 + 1), dtype=part.dtype)
+    for k, y0 in enumerate(oy.tolist()):
+        spec[k, y0 : y0 + bh] = part[k]
+    return scipy.fft.fft(spec, axis=1, overwrite_x=True)
 
 
 def _groups(lo: np.ndarray, hi: np.ndarray) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
@@ -187,41 +260,82 @@ def _groups(lo: np.ndarray, hi: np.ndarray) -> tuple[np.ndarray, np.ndarray, np.
 
 
 def _atlas(
-    p: np.ndarray, i0: np.ndarray, group: np.ndarray, n_groups: int
+    p: np.ndarray, i0: np.ndarray, group: np.ndarray, n_groups: int, overlap_only: bool = True
 ) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
     """Danger canvases of all groups at once, packed one after another in a flat "atlas".
 
     ``p`` (M, rows, cols) windows at lattice offsets ``i0`` (M, 2), each in one of ``n_groups`` groups.
     Returns the flat danger atlas, each group's canvas (lattice lo ix, iy, width, height) and its
-    start in the atlas.  One bincount per sum for every group keeps the cost off the Python side.
+    start in the atlas.  A group's canvas covers all of its windows, the sums over their cells taken
+    by one bincount per sum for every group at once.  Most groups are two vehicles, though, and
+    danger needs two occupants: with ``overlap_only`` such a group's canvas is the intersection of
+    its two windows (elsewhere the formula gives 0, up to round-off), and its danger is computed
+    there directly, adding the same two terms in the same order as the bincount would.
     """
     m, rows, cols = p.shape
+    size_w = np.array([cols, rows])
     lo = np.full((n_groups, 2), np.iinfo(np.int64).max)
     hi = np.full((n_groups, 2), np.iinfo(np.int64).min)
     np.minimum.at(lo, group, i0)
-    np.maximum.at(hi, group, i0 + np.array([cols, rows]))
+    np.maximum.at(hi, group, i0 + size_w)
+    pair_a = pair_b = pair_g = np.zeros(0, dtype=np.int64)
+    if overlap_only:
+        two = np.nonzero(np.bincount(group, minlength=n_groups)[group] == 2)[0]  # windows, ascending
+        o = np.argsort(group[two], kind="stable")
+        ab = two[o].reshape(-1, 2)  # (a, b), a < b: the bincount's order of the terms
+        plo = np.maximum(i0[ab[:, 0]], i0[ab[:, 1]])
+        phi = np.minimum(i0[ab[:, 0]], i0[ab[:, 1]]) + size_w
+        meet = np.all(phi > plo, axis=1)  # windows that do not meet: left to the general case
+        pair_a, pair_b, pair_g = ab[meet, 0], ab[meet, 1], group[ab[meet, 0]]
+        lo[pair_g], hi[pair_g] = plo[meet], phi[meet]
     wh = hi - lo
     size = wh[:, 0] * wh[:, 1]
     start = np.concatenate([[0], np.cumsum(size)[:-1]])
-    off = i0 - lo[group]
-    w = wh[group, 0]
-    flat = (
-        start[group][:, None, None]
-        + (off[:, 1, None, None] + np.arange(rows)[None, :, None]) * w[:, None, None]
-        + off[:, 0, None, None]
-        + np.arange(cols)[None, None, :]
-    ).ravel()
-    pv = p.ravel()
-    live = pv > 0
-    flat, pv = flat[live], pv[live]
-    ones = pv >= _ONE
-    q = np.where(ones, 0.0, pv)
     total = int(size.sum())
-    c1 = np.bincount(flat, weights=ones, minlength=total)
-    log0 = np.bincount(flat, weights=np.log1p(-q), minlength=total)
-    ratio = np.bincount(flat, weights=q / (1.0 - q), minlength=total)
+    general = np.ones(m, dtype=bool)
+    general[pair_a] = general[pair_b] = False
+    if np.any(general):
+        k = np.nonzero(general)[0]
+        g = group[k]
+        off = i0[k] - lo[g]
+        w = wh[g, 0]
+        flat = (
+            start[g][:, None, None]
+            + (off[:, 1, None, None] + np.arange(rows)[None, :, None]) * w[:, None, None]
+            + off[:, 0, None, None]
+            + np.arange(cols)[None, None, :]
+        ).ravel()
+        pv = p[k].ravel()
+        live = pv > 0
+        flat, pv = flat[live], pv[live]
+        ones = pv >= _ONE
+        q = np.where(ones, 0.0, pv)
+        c1 = np.bincount(flat, weights=ones, minlength=total)
+        log0 = np.bincount(flat, weights=np.log1p(-q), minlength=total)
+        ratio = np.bincount(flat, weights=q / (1.0 - q), minlength=total)
+        danger = _danger_from_sums(c1, log0, ratio)
+    else:
+        danger = np.zeros(total)
+    if len(pair_g):
+        pw, ph = wh[pair_g, 0], wh[pair_g, 1]
+        rr = np.arange(ph.max())[None, :, None]
+        cc = np.arange(pw.max())[None, None, :]
+        valid = (rr < ph[:, None, None]) & (cc < pw[:, None, None])
+        terms = []
+        for k in (pair_a, pair_b):
+            # The pair's cells in window k (clamped where the padding runs past the window).
+            y = np.minimum(lo[pair_g, 1, None, None] - i0[k, 1, None, None] + rr, rows - 1)
+            x = np.minimum(lo[pair_g, 0, None, None] - i0[k, 0, None, None] + cc, cols - 1)
+            pk = p[k[:, None, None], y, x]
+            one = pk >= _ONE
+            qk = np.where(one, 0.0, pk)
+            terms.append((one, np.log1p(-qk), qk / (1.0 - qk)))
+        (o1, l1, r1), (o2, l2, r2) = terms
+        d = _danger_from_sums((0.0 + o1) + o2, (0.0 + l1) + l2, (0.0 + r1) + r2)
+        flat = start[pair_g][:, None, None] + rr * pw[:, None, None] + cc
+        danger[flat[valid]] = d[valid]
     canvas = np.concatenate([lo, wh], axis=1)
-    return _danger_from_sums(c1, log0, ratio), canvas, start
+    return danger, canvas, start
 
 
 def danger_map(batch: VehicleBatch, cfg: DangerConfig | None = None, keep_grid: bool = False) -> DangerMapResult:
@@ -254,7 +368,7 @@ def danger_map(batch: VehicleBatch, cfg: DangerConfig | None = None, keep_grid: 
     fp_all = batch.footprint[owner_all] + shift[owner_all, cand_k][:, None, :]
     cov_all = cov_k[owner_all, cand_k]
     p, i0 = occupancy_windows(fp_all, cov_all, cfg)
-    danger, canvas, start = _atlas(p, i0, group_all, n_groups)
+    danger, canvas, start = _atlas(p, i0, group_all, n_groups, overlap_only=not keep_grid)
     # Peak of each group (segments of the atlas), then of each horizon.
     gmax = np.maximum.reduceat(danger, start)
     for g in np.argsort(-gmax):

@@ -257,7 +257,7 @@ class _Vehicle:
     last_live: float = -math.inf  # last time vehicles passed it fast (its lane is live)
     decel: float = 0.0  # speed drop rate over decel_window_s, m/s²
 
-    def push(self, t: float, speed: float, vel: np.ndarray, window: float) -> None:
+    def push(self, t: float, speed: float, vel: np.ndarray, window: float, heading: np.ndarray | None = None) -> None:
         self.prev_speed = self.speeds[-1] if self.speeds else None
         self.prev_vel = self.vel
         self.times.append(t)
@@ -271,7 +271,7 @@ class _Vehicle:
         self.decel = (self.speeds[0] - speed) / dt if dt >= 0.5 * window else 0.0
         self.vel = vel
         if speed > 0.5:
-            self.heading = vel / speed
+            self.heading = vel / speed if heading is None else heading
 
 
 @dataclass
@@ -282,6 +282,7 @@ class _Contact:
     speed_kmh: float  # faster vehicle at first contact
     pre_kmh: tuple[float, float] = (0.0, 0.0)  # each vehicle's speed just before the contact
     where: tuple[float, float] = (math.nan, math.nan)  # mid-point of the pair at first contact
+    opposing: bool = False  # on opposite courses at first contact (head-on)
     key: tuple | None = None  # the crash incident it reports to (one per crash site)
     max_decel: float = 0.0
     slow_since: float | None = None  # since when a vehicle of the pair has lost most of its speed
@@ -368,8 +369,11 @@ class EventEngine:
                     m = self._pair_dict(batch, pm, i, j)
                     self._conflict(out, frame, t, key, m, self._mid(batch, i, j))
             # contacts (crash detection)
-            touch = gate & (pm.gap[iu, ju] <= cfg.contact_gap_m)
+            mature = batch.n_obs >= cfg.contact_min_obs
+            touch = gate & mature[iu] & mature[ju] & (pm.gap[iu, ju] <= cfg.contact_gap_m)
             for i, j in zip(iu[touch].tolist(), ju[touch].tolist(), strict=True):
+                if pm.angle[i, j] >= cfg.opposite_min_deg and not self._paths_meet(batch, i, j):
+                    continue  # oncoming vehicles whose outlines merged in the image as they passed
                 pair = tuple(sorted((int(ids[i]), int(ids[j]))))
                 if pair not in self._contacts:
                     self._contacts[pair] = self._new_contact(t, batch, pm, i, j)
@@ -420,11 +424,14 @@ class EventEngine:
 
     def _remember(self, t: float, batch: VehicleBatch) -> None:
         w = self.cfg.decel_window_s
-        for k, vid in enumerate(batch.ids.tolist()):
+        with np.errstate(divide="ignore", invalid="ignore"):
+            head = batch.vel / batch.speed[:, None]  # used only where speed > 0.5: vel / speed, all at once
+        vel = batch.vel
+        for k, (vid, sp) in enumerate(zip(batch.ids.tolist(), batch.speed.tolist(), strict=True)):
             mem = self._vehicles.get(vid)
             if mem is None:
                 mem = self._vehicles[vid] = _Vehicle()
-            mem.push(t, float(batch.speed[k]), batch.vel[k], w)
+            mem.push(t, sp, vel[k], w, head[k])
 
     @staticmethod
     def _mid(batch: VehicleBatch, i: int, j: int) -> tuple[float, float]:
@@ -546,6 +553,7 @@ class EventEngine:
             speed_kmh=float(sp) * KMH,
             pre_kmh=(pre[0], pre[1]),
             where=self._mid(batch, i, j),
+            opposing=bool(pm.angle[i, j] >= self.cfg.opposite_min_deg),
         )
 
     def _crash_detected(self, out, frame, t, batch: VehicleBatch, pm, index: dict[int, int]) -> None:
@@ -586,6 +594,7 @@ class EventEngine:
             # It must also come fast: a car slowing gently into a queue behind a stopped one
             # (whose footprints touch through box noise) is no impact.
             lost = False
+            drop_kmh = 0.0
             elapsed = max(t - c.first_t, 1e-3)
             for n, k in enumerate((i, j)):
                 if k is not None:
@@ -593,6 +602,18 @@ class EventEngine:
                     big = p - v >= max(cfg.impact_min_drop_kmh, cfg.impact_drop_frac * p)
                     fast = c.slow_since is not None or (p - v) / KMH / elapsed >= cfg.impact_mean_decel_mps2
                     lost |= big and fast
+                    drop_kmh = max(drop_kmh, p - v)
+            if lost and i is not None and j is not None:
+                # A collision changes the pair's relative motion: they end up moving alike, or (side by
+                # side) one stops, a sideswiped car spinning out.  Vehicles whose speed difference at
+                # contact survives went past each other (an overlap in the image); head-on, both stop.
+                rel_kmh = float(np.linalg.norm(batch.vel[i] - batch.vel[j])) * KMH
+                allowed = (
+                    cfg.impact_rel_speed_frac * c.dv_kmh
+                    if c.opposing
+                    else max(cfg.impact_rel_speed_frac * c.dv_kmh, drop_kmh)
+                )
+                lost = rel_kmh <= max(allowed, cfg.min_impact_dv_kmh)
             if not lost:
                 c.slow_since = None
                 continue

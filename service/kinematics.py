@@ -159,6 +159,9 @@ class KinematicState:
     pos_cov: np.ndarray  # (N, 2, 2) m^2
     n_obs: np.ndarray  # (N,) observations so far (velocity is meaningless while n_obs < 2)
     t: np.ndarray  # (N,) time of each vehicle's last observation, s
+    # (N,) observations since the position last jumped (re-anchored: the track took over another
+    # blob); what the motion estimate rests on for this object.  Equals n_obs without jumps.
+    n_steady: np.ndarray
 
     @property
     def speed_kmh(self) -> np.ndarray:
@@ -205,6 +208,7 @@ def _templates(order: int) -> tuple[np.ndarray, np.ndarray, np.ndarray, np.ndarr
 
 
 _TEMPLATES: dict[int, tuple[np.ndarray, ...]] = {}
+_MATS: dict[tuple[int, bytes, bytes], tuple[np.ndarray, np.ndarray]] = {}  # (F, Q) per distinct steps
 
 
 def _full_mats(dt: np.ndarray, order: int, q: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
@@ -216,12 +220,22 @@ def _full_mats(dt: np.ndarray, order: int, q: np.ndarray) -> tuple[np.ndarray, n
     vehicles share the same step.
     """
     d = np.asarray(dt, dtype=float).reshape(-1)
-    u, inv = np.unique(d, return_inverse=True)
-    eF, cF, eQ, cQ, axis = _templates(order)
-    qm = np.where(axis >= 0, np.asarray(q, dtype=float)[np.maximum(axis, 0)], 0.0) * cQ
-    uu = u[:, None, None]
-    F = uu**eF * cF
-    Q = uu**eQ * qm
+    if d.size and np.all(d == d[0]):  # the usual frame: one step for all (np.unique's sort is the cost)
+        u, inv = d[:1], np.zeros(d.size, dtype=np.intp)
+    else:
+        u, inv = np.unique(d, return_inverse=True)
+    qa = np.asarray(q, dtype=float)
+    key = (order, qa.tobytes(), u.tobytes())
+    mats = _MATS.get(key)
+    if mats is None:
+        eF, cF, eQ, cQ, axis = _templates(order)
+        qm = np.where(axis >= 0, qa[np.maximum(axis, 0)], 0.0) * cQ
+        uu = u[:, None, None]
+        mats = (uu**eF * cF, uu**eQ * qm)
+        if len(_MATS) >= 256:  # steps and horizons repeat frame after frame; bound the cache all the same
+            _MATS.clear()
+        _MATS[key] = mats
+    F, Q = mats
     inv = inv.reshape(-1)
     return F[inv], Q[inv]
 
@@ -322,6 +336,7 @@ class RoadKinematics:
         self._dt = np.full(cap, c.delta_ref_dt)  # last step (smooth model's covariance needs it)
         self._emp = np.zeros((cap, 2, 2))  # smooth model: empirical measurement covariance
         self._out = np.zeros(cap, dtype=np.int64)  # consecutive gated innovations (jump detection)
+        self._n_at_jump = np.zeros(cap, dtype=np.int64)  # observation count when the position last jumped
         self._imm = c.model == "imm"
         if self._imm:  # per-mode states (0: steady CV, 1: manoeuvre CA) and mode probabilities
             self._xm = np.zeros((cap, 2, 6))
@@ -551,6 +566,7 @@ class RoadKinematics:
         self._dt = np.concatenate([self._dt, np.full(pad, self.config.delta_ref_dt)])
         self._emp = np.concatenate([self._emp, np.zeros((pad, 2, 2))])
         self._out = np.concatenate([self._out, np.zeros(pad, dtype=np.int64)])
+        self._n_at_jump = np.concatenate([self._n_at_jump, np.zeros(pad, dtype=np.int64)])
         if self._imm:
             self._xm = np.concatenate([self._xm, np.zeros((pad, 2, 6))])
             self._Pm = np.concatenate([self._Pm, np.zeros((pad, 2, 6, 6))])
@@ -593,6 +609,7 @@ class RoadKinematics:
         self._dt[slots] = c.delta_ref_dt
         self._emp[slots] = R
         self._out[slots] = 0
+        self._n_at_jump[slots] = 0
 
     def _jumps(self, slots: np.ndarray, d2: np.ndarray) -> np.ndarray:
         """Count gated innovations in a row; True where they reach ``jump_frames`` (a jump)."""
@@ -602,6 +619,7 @@ class RoadKinematics:
         cnt = np.where(d2 > c.gate_chi2, self._out[slots] + 1, 0)
         jump = cnt >= c.jump_frames
         self._out[slots] = np.where(jump, 0, cnt)
+        self._n_at_jump[slots[jump]] = self._n[slots[jump]]  # the jumping fix is the first of the new run
         return jump
 
     @staticmethod
@@ -747,6 +765,7 @@ class RoadKinematics:
             pos_cov=self._P[slots, :2, :2].copy(),
             n_obs=self._n[slots].copy(),
             t=self._t[slots].copy(),
+            n_steady=self._n[slots] - self._n_at_jump[slots],
         )
 
 

@@ -18,7 +18,7 @@ from service.detect.filters import FilterConfig, filter_detections
 from service.events import EventEngine
 from service.geometry import image_to_road, road_to_image
 from service.kinematics import KinematicsConfig, RoadKinematics, road_noise_std
-from service.safety import VehicleBatch
+from service.safety import VehicleBatch, batch_from_state
 from service.schemas import Alert, FrameState, VehicleState
 from service.tracking import Tracker, TrackerConfig
 from service.types import Track
@@ -202,31 +202,10 @@ class CameraPipeline:
         known = set(self.kinematics.ids.tolist())
         report = np.array([tr.id for tr in tracks if tr.id in known and tr.id in self.records], dtype=np.int64)
         if report.size:
-            st = self.kinematics.state(report)
-            keep = st.n_obs >= self.config.min_report_obs
-            report = report[keep]
-        if report.size == 0:
-            return _empty_batch(self.horizons)
-        st = self.kinematics.state(report) if not keep.all() else st
-        # One prediction call: horizon 0 places coasting vehicles where the filter expects
-        # them now (not where last seen), the rest are the danger horizons.
-        mean, cov = self.kinematics.predict(np.concatenate([[0.0], self.horizons]), report)
-        pos, mean, cov = mean[:, 0, :], mean[:, 1:], cov[:, 1:]
-        fp = np.stack([self.records[i].footprint_rel for i in report.tolist()]) + pos[:, None, :]
+            report = report[self.kinematics.state(report).n_obs >= self.config.min_report_obs]
         cls_of = {tr.id: tr.cls for tr in tracks}
-        return VehicleBatch(
-            ids=report,
-            cls=np.array([cls_of[i] for i in report.tolist()]),
-            pos=pos,
-            vel=st.vel,
-            acc=st.acc,
-            speed=st.speed,
-            footprint=fp,
-            pred_mean=mean,
-            pred_cov=cov,
-            horizons=self.horizons,
-            n_obs=st.n_obs,
-        )
+        rel = np.stack([self.records[i].footprint_rel for i in report.tolist()]) if report.size else np.zeros((0, 4, 2))
+        return batch_from_state(self.kinematics, report, rel, [cls_of[i] for i in report.tolist()], self.horizons)
 
     def _frame_state(self, frame_idx: int, t: float, batch: VehicleBatch, tracks: list[Track]) -> FrameState:
         boxes = {tr.id: tr.box for tr in tracks}
@@ -256,20 +235,3 @@ class CameraPipeline:
             for k, i in enumerate(batch.ids.tolist())
         ]
         return FrameState(frame=frame_idx, t=t, vehicles=vehicles)
-
-
-def _empty_batch(horizons: np.ndarray) -> VehicleBatch:
-    h = len(horizons)
-    return VehicleBatch(
-        ids=np.zeros(0, dtype=np.int64),
-        cls=np.zeros(0, dtype=str),
-        pos=np.zeros((0, 2)),
-        vel=np.zeros((0, 2)),
-        acc=np.zeros((0, 2)),
-        speed=np.zeros(0),
-        footprint=np.zeros((0, 4, 2)),
-        pred_mean=np.zeros((0, h, 2)),
-        pred_cov=np.zeros((0, h, 2, 2)),
-        horizons=horizons,
-        n_obs=np.zeros(0, dtype=np.int64),
-    )

@@ -12,12 +12,17 @@ the (N, N) arrays, never zero; ``None`` when it leaves the process (JSON has no 
 
 from __future__ import annotations
 
+from collections.abc import Sequence
 from dataclasses import dataclass
+from typing import TYPE_CHECKING
 
 import numpy as np
 
 from service.danger_config import DangerConfig
 from service.gaps import pairwise_gaps
+
+if TYPE_CHECKING:
+    from service.kinematics import RoadKinematics
 
 KMH = 3.6  # km/h per m/s
 CONFLICT_TYPES = ("rear_end", "lane_change", "crossing")
@@ -128,6 +133,58 @@ class VehicleBatch:
             horizons=hz,
             n_obs=np.broadcast_to(np.asarray(n_obs), (n,)).copy(),
         )
+
+
+def batch_from_state(
+    kin: RoadKinematics,
+    ids: np.ndarray | Sequence[int],
+    footprint_rel: np.ndarray,
+    classes: np.ndarray | Sequence[str],
+    horizons: np.ndarray | Sequence[float],
+) -> VehicleBatch:
+    """The frame's batch of vehicles ``ids`` from the kinematics: one state and one prediction call.
+
+    ``footprint_rel`` (N, 4, 2) are the footprints relative to their centres, ``classes`` (N,) the
+    class names.  Horizon 0 is predicted along with ``horizons``: a coasting vehicle then stands
+    where the filter expects it now, not where it was last seen, and its footprint is placed there.
+    """
+    ids_a = np.asarray(ids, dtype=np.int64).reshape(-1)
+    hz = np.asarray(horizons, dtype=np.float64).reshape(-1)
+    n = len(ids_a)
+    if n == 0:
+        return VehicleBatch(
+            ids=ids_a,
+            cls=np.zeros(0, dtype=str),
+            pos=np.zeros((0, 2)),
+            vel=np.zeros((0, 2)),
+            acc=np.zeros((0, 2)),
+            speed=np.zeros(0),
+            footprint=np.zeros((0, 4, 2)),
+            pred_mean=np.zeros((0, len(hz), 2)),
+            pred_cov=np.zeros((0, len(hz), 2, 2)),
+            horizons=hz,
+            n_obs=np.zeros(0, dtype=np.int64),
+        )
+    rel = np.asarray(footprint_rel, dtype=np.float64)
+    if rel.shape != (n, 4, 2):
+        raise ValueError(f"batch_from_state: footprint_rel must have shape ({n}, 4, 2) for {n} ids, got {rel.shape}")
+    st = kin.state(ids_a)
+    mean, cov = kin.predict(np.concatenate([[0.0], hz]), ids_a)
+    pos = mean[:, 0, :]
+    return VehicleBatch(
+        ids=ids_a,
+        cls=np.asarray(classes, dtype=str),
+        pos=pos,
+        vel=st.vel,
+        acc=st.acc,
+        speed=st.speed,
+        footprint=rel + pos[:, None, :],
+        pred_mean=mean[:, 1:],
+        pred_cov=cov[:, 1:],
+        horizons=hz,
+        # what the safety measures may trust: fixes since the track last jumped onto another blob
+        n_obs=st.n_steady,
+    )
 
 
 def box_footprint(center: np.ndarray, length: float = 4.5, width: float = 1.8, heading: float = 0.0) -> np.ndarray:

@@ -2,7 +2,9 @@
 
 Each track carries a filterpy ``KalmanFilter`` on the image box with state
 ``(cx, cy, w, h, vcx, vcy, vw, vh)``; the noise is proportional to the box height (as in
-Deep-SORT), so near (big) and far (small) vehicles are treated alike.  Every frame:
+Deep-SORT), so near (big) and far (small) vehicles are treated alike.  The filters' predict and
+update steps are filterpy's equations, run for all tracks at once on their stacked ``x`` and
+``P`` (per-track calls were the tracker's main cost).  Every frame:
 
 1. all tracks are predicted to the frame time (timestamps, when given, set the step so a
    dropped frame is a longer step, not a miss of the model);
@@ -195,6 +197,15 @@ def _box_to_z(box: np.ndarray) -> np.ndarray:
     return np.array([(x1 + x2) / 2.0, (y1 + y2) / 2.0, x2 - x1, y2 - y1])
 
 
+def _boxes_of(X: np.ndarray) -> np.ndarray:
+    """Boxes x1,y1,x2,y2 (T,4) of filter states (T,8); sizes below 1 px count as 1 px (as ``_TrackState.box``)."""
+    if len(X) == 0:
+        return np.zeros((0, 4))
+    cx, cy = X[:, 0], X[:, 1]
+    w, h = np.maximum(X[:, 2], 1.0), np.maximum(X[:, 3], 1.0)
+    return np.column_stack([cx - w / 2.0, cy - h / 2.0, cx + w / 2.0, cy + h / 2.0])
+
+
 @dataclass
 class _TrackState:
     id: int
@@ -267,16 +278,16 @@ class Tracker:
         use_app = c.appearance_weight > 0 and frame is not None and len(detections) > 0
         det_hists = np.stack([box_histogram(frame, b, c.hist_bins) for b in boxes]) if use_app else None
 
-        # 1. predict every track to this frame.
+        # 1. predict every track to this frame (all filters in one batched step).
+        X, P = self._predict_all(steps)
         for s in self._tracks:
-            self._predict(s, steps)
             s.age += 1
             s.time_since_update += steps
             s.det_index = None
             s.contour = None
 
         n_trk = len(self._tracks)
-        trk_boxes = np.stack([s.box() for s in self._tracks]) if n_trk else np.zeros((0, 4))
+        trk_boxes = _boxes_of(X)
         iou = iou_matrix(trk_boxes, boxes)
         if c.buffer > 0 or c.coast_buffer_growth > 0:
             tsu = np.array([s.time_since_update for s in self._tracks], dtype=float)
@@ -310,9 +321,12 @@ class Tracker:
             pairs += list(zip(cand[m2_t].tolist(), low[m2_d].tolist(), strict=True))
 
         used_d = set()
+        if pairs:
+            ti_a = np.array([ti for ti, _ in pairs], dtype=np.int64)
+            self._correct_all(ti_a, boxes[[di for _, di in pairs]], X, P)
         for ti, di in pairs:
             s = self._tracks[ti]
-            self._correct(s, boxes[di], detections[di])
+            self._matched(s, detections[di])
             s.det_index = di
             if det_hists is not None:
                 s.hist = (
@@ -335,18 +349,33 @@ class Tracker:
                 s.hist = det_hists[di]
             self._tracks.append(s)
 
-        return [self._public(s) for s in self._tracks if s.confirmed and s.time_since_update <= c.report_coasting]
+        out = [s for s in self._tracks if s.confirmed and s.time_since_update <= c.report_coasting]
+        out_boxes = _boxes_of(np.stack([s.kf.x for s in out])) if out else np.zeros((0, 4))
+        return [self._public(s, b) for s, b in zip(out, out_boxes, strict=True)]
 
     # ------------------------------------------------------------------ internals
     def _validate(self, detections: Sequence[Detection]) -> tuple[np.ndarray, np.ndarray]:
         if isinstance(detections, Detection) or not isinstance(detections, Sequence):
             raise TypeError(f"Tracker.update expects a list of Detection, got {type(detections).__name__}")
         n = len(detections)
-        boxes = np.empty((n, 4))
-        scores = np.empty(n)
         for i, d in enumerate(detections):
             if not isinstance(d, Detection):
                 raise TypeError(f"Tracker.update: detections[{i}] is a {type(d).__name__}, expected a Detection")
+        try:  # all at once; on any doubt, the per-detection checks below say which one is wrong
+            boxes = np.array([d.box for d in detections], dtype=float).reshape(n, 4)
+            scores = np.array([d.score for d in detections], dtype=float).reshape(n)
+        except (TypeError, ValueError):
+            boxes = scores = None
+        if (
+            boxes is not None
+            and np.all(np.isfinite(boxes))
+            and np.all((boxes[:, 2] > boxes[:, 0]) & (boxes[:, 3] > boxes[:, 1]))
+            and np.all(np.isfinite(scores))
+        ):
+            return boxes, scores
+        boxes = np.empty((n, 4))
+        scores = np.empty(n)
+        for i, d in enumerate(detections):
             b = np.asarray(d.box, dtype=float)
             if b.shape != (4,) or not np.all(np.isfinite(b)):
                 raise ValueError(
@@ -384,25 +413,67 @@ class Tracker:
             self._dt_nominal = 0.9 * self._dt_nominal + 0.1 * dt if dt > 0.5 * self._dt_nominal else dt
         return max(1, int(round(dt / self._dt_nominal)))
 
-    def _noise_scale(self, s: _TrackState) -> float:
-        return max(float(s.kf.x[3]), 1.0) ** 2
-
-    def _predict(self, s: _TrackState, steps: int) -> None:
-        kf = s.kf
-        if kf.x[2] + steps * kf.x[6] <= 1.0:  # size would collapse: freeze the size change
-            kf.x[6] = 0.0
-        if kf.x[3] + steps * kf.x[7] <= 1.0:
-            kf.x[7] = 0.0
+    def _transition(self, steps: int) -> np.ndarray:
         F = self._F_cache.get(steps)
         if F is None:
             F = np.eye(8)
             F[:4, 4:] = steps * np.eye(4)
             self._F_cache[steps] = F
-        kf.predict(F=F, Q=self._Q_unit * (self._noise_scale(s) * steps))
+        return F
 
-    def _correct(self, s: _TrackState, box: np.ndarray, det: Detection) -> None:
-        z = _box_to_z(box)
-        s.kf.update(z, R=self._R_unit * (z[3] ** 2))
+    def _predict_all(self, steps: int) -> tuple[np.ndarray, np.ndarray]:
+        """``KalmanFilter.predict`` of every track at once; returns the stacked states (T,8), (T,8,8).
+
+        The same maths as filterpy's ``predict(F, Q)`` per track (x = F x, P = F P Fᵀ + Q, with Q
+        scaled by the box height), as batched matrix products: the per-track calls were the
+        tracker's main cost.  Each filter's ``x`` and ``P`` are then rows of the stacks.
+        """
+        if not self._tracks:
+            return np.zeros((0, 8)), np.zeros((0, 8, 8))
+        X = np.stack([s.kf.x for s in self._tracks])
+        P = np.stack([s.kf.P for s in self._tracks])
+        # A size that would collapse: freeze the size change.
+        X[:, 6] = np.where(X[:, 2] + steps * X[:, 6] <= 1.0, 0.0, X[:, 6])
+        X[:, 7] = np.where(X[:, 3] + steps * X[:, 7] <= 1.0, 0.0, X[:, 7])
+        F = self._transition(steps)
+        scale = np.maximum(X[:, 3], 1.0) ** 2 * steps  # noise proportional to the box height
+        X = X @ F.T
+        P = F @ P @ F.T + self._Q_unit * scale[:, None, None]
+        self._store(range(len(self._tracks)), X, P)
+        return X, P
+
+    def _correct_all(self, ti: np.ndarray, boxes: np.ndarray, X: np.ndarray, P: np.ndarray) -> None:
+        """``KalmanFilter.update`` of tracks ``ti`` with boxes (K,4), batched; updates ``X``, ``P`` rows too.
+
+        filterpy's update with H = [I 0]: S = H P Hᵀ + R, K = P Hᵀ S⁻¹, x += K (z - H x) and the
+        Joseph form P = (I - K H) P (I - K H)ᵀ + K R Kᵀ.
+        """
+        z = np.column_stack(
+            [
+                (boxes[:, 0] + boxes[:, 2]) / 2.0,
+                (boxes[:, 1] + boxes[:, 3]) / 2.0,
+                boxes[:, 2] - boxes[:, 0],
+                boxes[:, 3] - boxes[:, 1],
+            ]
+        )
+        x, Pk = X[ti], P[ti]
+        R = self._R_unit * (z[:, 3] ** 2)[:, None, None]
+        PHT = Pk[:, :, :4]
+        S = Pk[:, :4, :4] + R
+        K = PHT @ np.linalg.inv(S)
+        x = x + (K @ (z - x[:, :4])[:, :, None])[:, :, 0]
+        I_KH = np.broadcast_to(np.eye(8), Pk.shape).copy()
+        I_KH[:, :, :4] -= K
+        Pk = I_KH @ Pk @ np.swapaxes(I_KH, 1, 2) + K @ R @ np.swapaxes(K, 1, 2)
+        X[ti], P[ti] = x, Pk
+        self._store(ti.tolist(), X, P)
+
+    def _store(self, rows, X: np.ndarray, P: np.ndarray) -> None:
+        for i in rows:
+            kf = self._tracks[i].kf
+            kf.x, kf.P = X[i], P[i]
+
+    def _matched(self, s: _TrackState, det: Detection) -> None:
         s.hits += 1
         s.time_since_update = 0
         s.score = float(det.score)
@@ -435,10 +506,10 @@ class Tracker:
         ok = allowed[r, c]
         return r[ok], c[ok]
 
-    def _public(self, s: _TrackState) -> Track:
+    def _public(self, s: _TrackState, box: np.ndarray | None = None) -> Track:
         return Track(
             id=s.id,
-            box=s.box(),
+            box=s.box() if box is None else box,
             cls=s.cls_votes.most_common(1)[0][0],
             score=s.score,
             contour=s.contour,

@@ -330,3 +330,78 @@ def test_unusable_predictions_are_left_out_not_fatal():
     res = danger_map(b, DangerConfig())
     assert [p.pair for p in res.predictions] == [(1, 2)]
     assert np.all((res.peak >= 0) & (res.peak <= 1))
+
+
+# --------------------------------------------------------------------------- fast paths = the definition
+
+
+def test_footprint_raster_on_its_bounding_box_equals_the_whole_window_test():
+    # The occupancy raster tests only each footprint's (padded) bounding box; the cells must be
+    # exactly those the point-in-quadrangle test finds over the whole window, edge cases included.
+    from service.danger_map import _raster_windows
+    from service.safety import inside_convex
+
+    rng = np.random.default_rng(3)
+    c, rows, cols = 0.25, 60, 90
+    for trial in range(300):
+        m = int(rng.integers(1, 5))
+        fp = np.stack(
+            [
+                box_footprint(rng.uniform(-150, 150, 2), rng.uniform(0.3, 10), rng.uniform(0.3, 3), rng.uniform(-4, 4))
+                for _ in range(m)
+            ]
+        )
+        if trial % 2:  # corners on cell edges: centres exactly on the footprint's edges
+            fp = np.round(fp / c) * c
+        i0 = np.floor(fp.min(axis=1) / c).astype(np.int64) - rng.integers(0, 25, (m, 2))
+        cx = ((i0[:, 0:1] + np.arange(cols)[None, :] + 0.5) * c)[:, None, :]
+        cy = ((i0[:, 1:2] + np.arange(rows)[None, :] + 0.5) * c)[:, :, None]
+        np.testing.assert_array_equal(_raster_windows(fp, i0, rows, cols, c), inside_convex(fp, cx, cy))
+
+
+@pytest.mark.parametrize("sigma_rate", [0.6, 0.0])
+@pytest.mark.parametrize("seed", [0, 1, 2, 3])
+def test_danger_map_on_the_overlaps_equals_the_map_over_whole_windows(seed, sigma_rate):
+    # Danger is evaluated only where two or more windows overlap unless the grid is kept; the
+    # peaks, their places and the predicted crashes must not depend on it.  Dense traffic on three
+    # lanes: groups of three and more vehicles with crashes to predict among them; sharp predictions
+    # (no spread) make plateaus of certain danger, where the peak found depends on tie-breaking.
+    rng = np.random.default_rng(seed)
+    n = 14
+    pos = np.column_stack([rng.uniform(0, 40, n), rng.choice([1.75, 5.25, 8.75], n) + rng.normal(0, 0.3, n)])
+    vel = np.column_stack([rng.uniform(5, 25, n), rng.normal(0, 1.0, n)])
+    b = batch(pos, vel, heading=np.arctan2(vel[:, 1], vel[:, 0]), sigma0_m=sigma_rate / 6, sigma_rate_mps=sigma_rate)
+    fast, full = danger_map(b), danger_map(b, keep_grid=True)
+    assert len(full.predictions) >= 3 and full.max_danger > 0.5
+    np.testing.assert_array_equal(fast.peak, full.peak)
+    np.testing.assert_array_equal(fast.peak_xy, full.peak_xy)
+    assert fast.predictions == full.predictions
+
+
+def test_batch_from_state_places_coasting_vehicles_where_the_filter_expects_them():
+    from service.kinematics import RoadKinematics
+    from service.safety import batch_from_state
+
+    kin = RoadKinematics()
+    v = np.array([[20.0, 0.0], [15.0, 0.5], [-10.0, 0.0]])
+    p0 = np.array([[0.0, 1.75], [30.0, 5.25], [80.0, 8.75]])
+    for f in range(10):
+        t = f * 0.04
+        ids = [1, 2, 3] if f < 9 else [1, 3]  # vehicle 2 misses the last frame
+        kin.update(ids, t, (p0 + v * t)[np.array(ids) - 1])
+    rel = np.stack([box_footprint([0.0, 0.0], 4.0 + k, 1.8) for k in range(3)])
+    hz = np.array([0.5, 1.0])
+    b = batch_from_state(kin, [2, 1, 3], rel[[1, 0, 2]], ["truck", "car", "bus"], hz)
+    # vehicle 2 was last seen at 0.32 s; now (0.36 s) it is one step further on
+    np.testing.assert_allclose(b.pos[0], p0[1] + v[1] * 0.36, atol=1e-6)
+    mean, cov = kin.predict(hz, [2, 1, 3])
+    np.testing.assert_allclose(b.pred_mean, mean, rtol=1e-12, atol=1e-12)
+    np.testing.assert_allclose(b.pred_cov, cov, rtol=1e-12, atol=1e-12)
+    np.testing.assert_allclose(b.footprint, rel[[1, 0, 2]] + b.pos[:, None, :])
+    assert b.ids.tolist() == [2, 1, 3] and b.cls.tolist() == ["truck", "car", "bus"]
+    assert b.n_obs.tolist() == [9, 10, 10]
+    np.testing.assert_allclose(b.vel, kin.state([2, 1, 3]).vel)
+    empty = batch_from_state(kin, [], np.zeros((0, 4, 2)), [], hz)
+    assert len(empty) == 0 and empty.pred_cov.shape == (0, 2, 2, 2)
+    with pytest.raises(ValueError, match=r"footprint_rel must have shape \(3, 4, 2\)"):
+        batch_from_state(kin, [1, 2, 3], rel[:2], ["car"] * 3, hz)

@@ -467,3 +467,52 @@ def test_time_must_not_go_back():
     engine.step(0, 1.0, b)
     with pytest.raises(ValueError, match="non-decreasing"):
         engine.step(1, 0.5, b)
+
+
+def oncoming_overlap(t: float) -> list[tuple[float, ...]]:
+    """Oncoming cars in their lanes (3.5 m apart) whose outlines merge in the image as they pass: the
+    westbound car's track takes the merged blob (it jumps into the other lane for 0.3 s) and then keeps
+    on the blob of a car parked beyond it, its speed falling to nothing, while the eastbound car drives on."""
+    t_meet = 0.8  # both at x = 0
+    east = (1, -20.0 + 25.0 * t, 0.0, 25.0, 0.0, 0.0, 0.0)
+    if t < t_meet:
+        west = (2, 20.0 - 25.0 * t, 3.5, -25.0, 0.0, 0.0, 0.0)
+    elif t < t_meet + 0.3:
+        west = (2, 20.0 - 25.0 * t, 0.2, -25.0, 0.0, 0.0, 0.0)  # on the merged blob
+    else:
+        v = max(0.0, 25.0 - 60.0 * (t - t_meet - 0.3))  # a broken track: 60 m/s² to a stop
+        west = (2, 20.0 - 25.0 * (t_meet + 0.3) - 5.0 * min(t - t_meet - 0.3, 0.42), 3.5, -v, 0.0, 0.0, 0.0)
+    return [east, west]
+
+
+def test_vehicles_that_keep_their_speed_difference_did_not_collide():
+    """After a collision the pair moves alike (or one stops); here one speed falls but the other car goes on
+    at its own speed in the opposite direction: an image overlap with a broken track, not a crash."""
+    alerts, _ = run(oncoming_overlap, 5.0)
+    assert not of(alerts, "crash_detected")
+
+    # the same contact followed by both stopping is a crash (head-on)
+    def head_on(t: float) -> list[tuple[float, ...]]:
+        rows = oncoming_overlap(t)
+        if t >= 1.1:
+            rows[0] = (1, -20.0 + 25.0 * 1.1, 0.0, 0.0, 0.0, 0.0, 0.0)
+        return rows
+
+    alerts, _ = run(head_on, 5.0)
+    assert len(of(alerts, "crash_detected")) == 1
+
+
+def test_a_contact_with_a_brand_new_track_is_no_crash():
+    """A blob splitting in two gives a new track right against the old one, with a velocity that is still its
+    prior; the same rear-end numbers between mature tracks are a crash."""
+    cfg = DangerConfig()
+    engine = EventEngine(cfg, camera="cam1")
+    young: list[Alert] = []
+    for k in range(int(round(6.0 / DT)) + 1):
+        t = k * DT
+        b = make_batch(rear_end(t), n_obs=k + 1)
+        b.n_obs[1] = min(b.n_obs[1], cfg.contact_min_obs - 1)  # the leader's track never matures
+        young += engine.step(k, t, b)
+    assert not of(young, "crash_detected")
+    alerts, _ = run(rear_end, 6.0)
+    assert len(of(alerts, "crash_detected")) == 1

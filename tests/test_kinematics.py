@@ -344,3 +344,23 @@ def test_persistent_jump_is_re_anchored_not_dragged(model: str) -> None:
     est = smooth_track(t, pos, KinematicsConfig(model=model))
     ok = np.r_[np.arange(2, 38), np.arange(44, 78)]
     assert np.max(np.abs(est.speed[ok] - 25.0)) < 1.0
+
+
+@pytest.mark.parametrize("model", ["cv", "ca", "imm"])
+def test_a_jump_restarts_the_steady_count_but_not_the_observation_count(model: str) -> None:
+    """A track that takes over another blob (its position jumps 4 m sideways and stays) is re-anchored; the
+    safety measures must then treat its motion as new (`n_steady`), though the vehicle is not new (`n_obs`)."""
+    kin = RoadKinematics(KinematicsConfig(model=model))
+    t = 0.0
+    for k in range(30):
+        t = k * 0.04
+        kin.update(np.array([7]), t, np.array([[20.0 + 25.0 * t, 3.5]]))
+    st = kin.state([7])
+    assert st.n_obs[0] == 30 and st.n_steady[0] == 30
+    for k in range(30, 40):
+        t = k * 0.04
+        kin.update(np.array([7]), t, np.array([[20.0 + 25.0 * t, 7.5]]))
+    st = kin.state([7])
+    assert st.n_obs[0] == 40
+    assert 1 <= st.n_steady[0] <= 10 - kin.config.jump_frames + 1
+    assert abs(st.pos[0, 1] - 7.5) < 0.5  # re-anchored on the new blob

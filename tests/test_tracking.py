@@ -238,3 +238,41 @@ def test_bad_input_errors() -> None:
         TrackerConfig(min_hits=0)
     with pytest.raises(ValueError, match="report_coasting"):
         TrackerConfig(report_coasting=50, max_age=10)
+
+
+def test_batched_filters_follow_filterpy_step_by_step() -> None:
+    # The tracker predicts and corrects all its filterpy filters in one batch; each must end up
+    # where filterpy's own predict(F, Q) / update(z, R) would have put it.
+    from filterpy.kalman import KalmanFilter
+
+    c = TrackerConfig(min_hits=1)
+    tr = Tracker(c)
+    rng = np.random.default_rng(4)
+    start = np.array([[200.0, 300.0], [600.0, 320.0], [900.0, 500.0]])
+    ref: dict[int, KalmanFilter] = {}
+    for f in range(25):
+        p = start + np.array([[5.0, 1.0], [-3.0, 2.0], [4.0, -1.0]]) * f + rng.normal(0, 1.0, start.shape)
+        dets = [det(*q, w=80 + f, h=60 + f / 2) for k, q in enumerate(p) if not (k == 1 and 8 <= f < 11)]
+        for kf in ref.values():  # the reference: one filterpy filter per track, driven the tracker's way
+            kf.predict(
+                F=np.block([[np.eye(4), np.eye(4)], [np.zeros((4, 4)), np.eye(4)]]),
+                Q=tr._Q_unit * max(float(kf.x[3]), 1.0) ** 2,
+            )
+        tracks = tr.update(dets, t=f / 25)
+        for t in tracks:
+            d = t.extra["det_index"]
+            if t.id not in ref:
+                ref[t.id] = KalmanFilter(dim_x=8, dim_z=4)
+                ref[t.id].H = np.eye(4, 8)
+                ref[t.id].x = np.r_[
+                    (dets[d].box[:2] + dets[d].box[2:]) / 2, dets[d].box[2:] - dets[d].box[:2], np.zeros(4)
+                ]
+                ref[t.id].P = tr._tracks[[s.id for s in tr._tracks].index(t.id)].kf.P.copy()
+            elif d is not None:
+                b = dets[d].box
+                z = np.r_[(b[:2] + b[2:]) / 2, b[2:] - b[:2]]
+                ref[t.id].update(z, R=tr._R_unit * z[3] ** 2)
+        for s in tr._tracks:
+            np.testing.assert_allclose(s.kf.x, ref[s.id].x, rtol=1e-12, atol=1e-9)
+            np.testing.assert_allclose(s.kf.P, ref[s.id].P, rtol=1e-10, atol=1e-9)
+    assert len(ref) == 3
