@@ -27,14 +27,14 @@ def test_sharp_peak_is_the_shadow_band_and_bodies_are_not() -> None:
     assert verdict.tolist() == [True, True, True, False, False, False]
 
 
-def test_no_peak_means_no_cast_shadows_and_everything_is_foreground() -> None:
-    """Night or overcast: MOG2's candidates are dark bodies, all of them."""
+def test_no_peak_leaves_mog2s_call() -> None:
+    """No single shadow ratio (overcast, soft or patchy shadows): the model has no evidence, MOG2's labels stand."""
     rng = np.random.default_rng(1)
     m = ShadowModel(min_ratio=0.5, min_mass=5000)
     for k in range(20):
         m.update(_candidates(rng, None, 0, 3000), t=k * 0.04)
     assert m.ready and m.band is None
-    assert not m.is_shadow(np.linspace(0.5, 1.0, 11)).any()
+    assert m.is_shadow(np.linspace(0.5, 1.0, 11)).all()
 
 
 def test_until_ready_mog2s_labels_stand() -> None:
@@ -64,4 +64,4 @@ def test_a_peak_lighter_than_any_sunlit_shadow_is_not_taken(ratio: float) -> Non
     m = ShadowModel(min_ratio=0.5, min_mass=5000)
     for k in range(20):
         m.update(_candidates(rng, ratio, 3000, 500), t=k * 0.04)
-    assert m.band is None or not (m.band.lo <= ratio < m.band.hi)
+    assert m.band is None

@@ -8,8 +8,8 @@ and the 3D box sits on a cut silhouette.  A cast shadow, though, darkens one sur
 ratios that differ from vehicle to vehicle and face to face.  So the luminance ratios of all shadow
 candidates, accumulated over time, show a sharp peak at the scene's shadow ratio on top of a broad
 spread from bodies.  Only candidates inside that peak are shadow; the others are foreground.  With no
-sharp peak (night, overcast: no cast shadows) every candidate is foreground.  The histogram forgets
-with a time constant of minutes, so it follows the sun.
+sharp peak the model has nothing to say and MOG2's labels stand.  The histogram forgets with a time
+constant of minutes, so it follows the sun.
 """
 
 from __future__ import annotations
@@ -89,9 +89,12 @@ class ShadowModel:
         return ShadowBand(lo=(a - 1) / BINS, hi=(b + 2) / BINS, peak=(p + 0.5) / BINS, sharpness=float(sharp))
 
     def is_shadow(self, ratio: np.ndarray) -> np.ndarray:
-        """Which candidates (by ratio) are cast shadow.  Before the model is ready: all of them (MOG2's call)."""
-        if not self.ready:
+        """Which candidates (by ratio) are cast shadow.
+
+        Before the model is ready, or with no sharp peak: all of them, MOG2's call.  Real scenes with
+        soft or patchy shadows (overcast, shadows on textured ground) show no single ratio, and taking
+        every candidate for a body then glues real shadows to the vehicles.
+        """
+        if not self.ready or self.band is None:
             return np.ones(ratio.shape, dtype=bool)
-        if self.band is None:
-            return np.zeros(ratio.shape, dtype=bool)
         return (ratio >= self.band.lo) & (ratio < self.band.hi)
