@@ -263,18 +263,20 @@ class MotionDetector:
 
     def _reclassify_shadows(self, fg: np.ndarray, small: np.ndarray, t: float) -> None:
         """Shadow candidates (127) outside the scene's learnt cast-shadow band become foreground (in place)."""
-        ys, xs = np.nonzero(fg == 127)
-        if ys.size == 0:
+        pts = cv2.findNonZero(cv2.compare(fg, 127, cv2.CMP_EQ))
+        if pts is None:
             self.shadows.update(np.zeros(0), t)
             return
+        pts = pts.reshape(-1, 2)
+        xs, ys = pts[:, 0], pts[:, 1]
         bg = self._background()
-        num = small[ys, xs].astype(np.float32).sum(axis=1) + 3.0
-        den = bg[ys, xs].astype(np.float32).sum(axis=1) + 3.0
-        ratio = num / den
+        ratio = (small[ys, xs].sum(axis=1, dtype=np.float32) + 3.0) / (bg[ys, xs].sum(axis=1, dtype=np.float32) + 3.0)
         self.shadows.update(ratio, t)
-        shadow = self.shadows.is_shadow(ratio)
         band = self.shadows.band
-        if band is not None and shadow.any():
+        if band is None:
+            return  # no evidence of the scene's shadow ratio: MOG2's labels stand
+        shadow = self.shadows.is_shadow(ratio)
+        if shadow.any():
             # The penumbra (and the anti-aliased rim) lies between the shadow and the lit road: lighter than
             # the shadow, next to it.  Without this rule it stays glued to the vehicle as a one-pixel halo.
             core = np.zeros(fg.shape, np.uint8)
@@ -284,18 +286,18 @@ class MotionDetector:
         # A global lighting change (exposure, a cloud) makes the whole road a shade darker: candidates at the
         # frame's overall ratio are that, not bodies.  And a body is part of a vehicle: only candidates
         # connected to true foreground are taken in.
-        step = max(1, int(math.sqrt(small.shape[0] * small.shape[1] / 4000)))
-        g_num = small[::step, ::step].astype(np.float32).sum(axis=2) + 3.0
-        g_den = bg[::step, ::step].astype(np.float32).sum(axis=2) + 3.0
+        step = max(1, int(math.sqrt(small.shape[0] * small.shape[1] / 2000)))
+        g_num = small[::step, ::step].sum(axis=2, dtype=np.float32) + 3.0
+        g_den = bg[::step, ::step].sum(axis=2, dtype=np.float32) + 3.0
         overall = float(np.median(g_num / g_den))
         body = ~shadow & (np.abs(ratio / overall - 1.0) > LIGHTING_TOLERANCE)
         if not body.any():
             return
-        grown = (fg == 255).astype(np.uint8)
-        grown[ys[body], xs[body]] = 2
-        n, labels = cv2.connectedComponents((grown > 0).astype(np.uint8), connectivity=8)
+        grown = cv2.compare(fg, 255, cv2.CMP_EQ)
+        grown[ys[body], xs[body]] = 128
+        n, labels = cv2.connectedComponents(grown, connectivity=8)
         has_fg = np.zeros(n, bool)
-        has_fg[labels[grown == 1]] = True
+        has_fg[labels[grown == 255]] = True
         body &= has_fg[labels[ys, xs]]
         fg[ys[body], xs[body]] = 255
 
