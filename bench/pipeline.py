@@ -2,8 +2,12 @@
 and the per-frame cost of tracking + kinematics + danger for 10, 30 and 100 vehicles.
 
     python bench/pipeline.py [--video V --calibration C] [--frames N]
+    python -m bench.pipeline --per-frame-only [--baseline OLD_CHECKOUT] [--reps 3]
 
-Without --video it renders a 20 s 1080p `steady` scene first (cached in /tmp).
+Without --video it renders a 20 s 1080p `steady` scene first (cached in /tmp).  --per-frame-only
+skips the video timings; --baseline DIR (e.g. ``git archive HEAD~1 | tar -x -C DIR``) runs that
+checkout's `per_frame_cost` in a subprocess, alternating with this one's, and prints medians over
+--reps runs of each, so that both meet the same machine load.
 Targets: analyze/decode ratio >= 0.5, analyze >= 25 fps, tracking+kinematics+danger < 5 ms at 30.
 """
 
@@ -125,12 +129,59 @@ def per_frame_cost(cal: Calibration, n_vehicles: int, frames: int = 100) -> dict
     return out
 
 
+_CHILD = """
+import json, sys
+from service.calibration_file import load_calibration
+import bench.pipeline as bp
+print(json.dumps(bp.per_frame_cost(load_calibration(sys.argv[1]), int(sys.argv[2]))))
+"""
+
+
+def _cost_in(root: Path, calibration: Path, n: int) -> dict[str, float]:
+    """`per_frame_cost` of the checkout at ``root``, in a fresh interpreter that imports only it."""
+    import json
+    import os
+    import subprocess
+    import sys
+
+    env = {**os.environ, "PYTHONPATH": str(root)}
+    out = subprocess.run(
+        [sys.executable, "-c", _CHILD, str(calibration), str(n)], cwd=root, env=env, capture_output=True, text=True
+    )
+    if out.returncode != 0:
+        raise RuntimeError(f"per_frame_cost in {root} failed:\n{out.stderr[-2000:]}")
+    return json.loads(out.stdout.strip().splitlines()[-1])
+
+
+def compare(calibration: Path, baseline: Path, reps: int, counts: tuple[int, ...] = (10, 30, 100)) -> None:
+    """Median per-frame costs of ``baseline`` and of this checkout, runs alternated."""
+    here = Path(__file__).resolve().parents[1]
+    runs: dict[tuple[str, int], list[dict[str, float]]] = {}
+    for _ in range(reps):
+        for n in counts:
+            for tag, root in (("before", baseline), ("after", here)):
+                runs.setdefault((tag, n), []).append(_cost_in(root, calibration, n))
+    keys = ("track", "kinematics", "danger", "total")
+    print(f"per-frame cost (ms, median of {reps} alternated runs): before = {baseline}, after = {here}")
+    print("| vehicles | run | track | kinematics | danger+events | total |")
+    print("|---|---|---|---|---|---|")
+    for n in counts:
+        for tag in ("before", "after"):
+            med = {k: float(np.median([r[k] for r in runs[(tag, n)]])) for k in keys}
+            print(f"| {n} | {tag} | " + " | ".join(f"{med[k]:.2f}" for k in keys) + " |")
+
+
 def main() -> None:
     ap = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
     ap.add_argument("--video", type=Path)
     ap.add_argument("--calibration", type=Path)
     ap.add_argument("--frames", type=int, default=300)
+    ap.add_argument("--per-frame-only", action="store_true", help="skip the video timings")
+    ap.add_argument("--baseline", type=Path, help="an older checkout to compare the per-frame costs with")
+    ap.add_argument("--reps", type=int, default=3)
     args = ap.parse_args()
+    if args.baseline is not None and not (args.baseline / "service" / "danger_map.py").exists():
+        ap.error(f"--baseline {args.baseline}: expected a crashcast checkout (with service/danger_map.py)")
     if args.video is None:
         from service.synth.render import render_scene
         from service.synth.scenes import make_scene
@@ -141,6 +192,16 @@ def main() -> None:
             render_scene(make_scene("steady", seed=7, duration=20.0), scene_dir, progress=False)
         args.video, args.calibration = scene_dir / "video.mp4", scene_dir / "calibration.json"
     cal = load_calibration(args.calibration)
+    if args.baseline is not None:
+        compare(args.calibration, args.baseline, args.reps)
+        return
+    if args.per_frame_only:
+        print("| vehicles | track | kinematics | danger+events | total |")
+        print("|---|---|---|---|---|")
+        for n in (10, 30, 100):
+            c = per_frame_cost(cal, n)
+            print(f"| {n} | {c['track']:.2f} | {c['kinematics']:.2f} | {c['danger']:.2f} | {c['total']:.2f} |")
+        return
     dec = decode_fps(args.video, args.frames)
     ana, stages = analyze_fps(args.video, cal, args.frames)
     dec2 = decode_fps(args.video, args.frames)

@@ -60,6 +60,11 @@ class DangerConfig(BaseModel):
     predict_min_obs: Annotated[int, Field(ge=1)] = Field(
         10, description="crash_predicted only for tracks with this many fixes (a young track's velocity is a guess)"
     )
+    predict_min_lead_s: NonNeg = Field(
+        0.25,
+        description="a crash is predicted only this far ahead or more: nearer, box noise decides and a warning"
+        " is too late to act on (crash_detected takes over)",
+    )
     predict_min_closing_mps: NonNeg = Field(0.3, description="crash_predicted only between vehicles closing this fast")
     opposite_min_deg: Annotated[float, Field(gt=90, le=180)] = Field(
         150.0, description="vehicles heading apart by more than this pass in opposite lanes ..."

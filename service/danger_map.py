@@ -13,6 +13,8 @@ footprints are sharp.  Only vehicles whose windows overlap another's can make da
 they are rasterised: the cost follows the close pairs, not the traffic.  For the same reason a
 two-vehicle group's danger is evaluated only where its two windows intersect, and a footprint's
 raster only around its bounding box; both give exactly the numbers the whole windows would.
+Windows are blurred in one batch padded to the largest, unless that padding would more than double
+a large batch (young tracks' wide covariances beside sharp ones): then by size class.
 """
 
 from __future__ import annotations
@@ -24,7 +26,7 @@ import scipy.fft
 from scipy import ndimage
 
 from service.danger_config import DangerConfig
-from service.gaps import quad_distance
+from service.gaps import quads_touch
 from service.safety import VehicleBatch, inside_convex
 
 _ONE = 1.0 - 1e-12  # occupancy this close to 1 is certain
@@ -142,8 +144,14 @@ def occupancy_windows(
         0.5 * (cov[:, 0, 1] + cov[:, 1, 0])[:, None, None],
         cov[:, 1, 1][:, None, None],
     )
-    gauss = np.exp(-2.0 * np.pi**2 * (sxx * kx**2 + 2.0 * sxy * kx * ky + syy * ky**2))
-    p = scipy.fft.irfft2(_raster_spectra(fp, i0, rows, cols, c) * gauss, s=(rows, cols), axes=(1, 2))
+    # The Gaussian's transfer function, factored: two exponentials on the axes' frequencies and one on
+    # their products only where the covariance is correlated (the same values up to round-off).
+    spec = _raster_spectra(fp, i0, rows, cols, c)
+    spec *= np.exp(-2.0 * np.pi**2 * syy * ky**2) * np.exp(-2.0 * np.pi**2 * sxx * kx**2)
+    if np.any(sxy != 0.0):
+        spec *= np.exp(-4.0 * np.pi**2 * sxy * (ky * kx))
+    # spec is this function's own temporary: the inverse may work in place (no internal copy).
+    p = scipy.fft.irfft2(spec, s=(rows, cols), axes=(1, 2), overwrite_x=True)
     # FFT round-off (~1e-16) is no occupancy: snap it so that sharp footprints stay exactly 0 / 1.
     p[p < 1e-12] = 0.0
     p[p > _ONE] = 1.0
@@ -224,6 +232,68 @@ def _raster_spectra(fp: np.ndarray, i0: np.ndarray, rows: int, cols: int, c: flo
     return scipy.fft.fft(spec, axis=1, overwrite_x=True)
 
 
+@dataclass
+class _Windows:
+    """Occupancy windows of several sizes, stored flat: cell (row r, col c) of window k is
+    ``values[base[k] + r * cols[k] + c]``, the window's cell [0, 0] being lattice cell ``i0[k]`` (ix, iy).
+    """
+
+    values: np.ndarray  # flat
+    base: np.ndarray  # (M,) int
+    rows: np.ndarray  # (M,) int
+    cols: np.ndarray  # (M,) int
+    i0: np.ndarray  # (M, 2) int
+    p3: np.ndarray | None = None  # (M, rows, cols) view of ``values`` when all windows have one size
+
+    def at(self, k: np.ndarray, r: np.ndarray, c: np.ndarray) -> np.ndarray:
+        """Occupancy of window k at its cell (r, c), all broadcast (the cells must lie in the windows)."""
+        return self.values[self.base[k] + r * self.cols[k] + c]
+
+
+_SPLIT_CELLS = 1 << 18  # fewer cells than this in all (2 MB): one batch, whatever the padding costs
+
+
+def _occupancy(fp: np.ndarray, cov: np.ndarray, cfg: DangerConfig) -> _Windows:
+    """`occupancy_windows` of every candidate, in batches of similar window size.
+
+    One batch pads every window to the largest; one young track's wide covariance then makes all
+    windows of the frame large.  When that padding would more than double the cells (and they are
+    many), windows are batched by the power-of-two class of their own size instead.  A window's
+    values depend on its size only through the Gaussian's periodic wrap and its Nyquist term, as they
+    already did through the frame's largest window: negligible beyond a cell or two of spread.
+    """
+    m = len(fp)
+    c = cfg.cell_m
+    cap = int(np.ceil(cfg.max_window_m / c))
+    if m * cap * cap <= _SPLIT_CELLS:  # few windows: never worth splitting
+        padded = need = None
+    else:
+        lo, hi = _window_bounds(fp, cov, cfg)
+        need = np.minimum(np.floor(hi / c).astype(np.int64) - np.floor(lo / c).astype(np.int64) + 1, cap)
+        padded = m * int(need[:, 0].max()) * int(need[:, 1].max())
+    if need is None or padded <= _SPLIT_CELLS or padded <= 2 * int(need.prod(axis=1).sum()):
+        p, i0 = occupancy_windows(fp, cov, cfg)
+        _, rows, cols = p.shape
+        return _Windows(
+            p.reshape(-1), np.arange(m) * (rows * cols), np.full(m, rows), np.full(m, cols), i0.astype(np.int64), p
+        )
+    cls = np.ceil(np.log2(np.maximum(need, 1))).astype(np.int64)
+    key = cls[:, 0] * 64 + cls[:, 1]
+    parts, base = [], np.zeros(m, dtype=np.int64)
+    rows_k, cols_k = np.zeros(m, dtype=np.int64), np.zeros(m, dtype=np.int64)
+    i0_k = np.zeros((m, 2), dtype=np.int64)
+    start = 0
+    for kk in np.unique(key).tolist():
+        sel = np.nonzero(key == kk)[0]
+        p, i0 = occupancy_windows(fp[sel], cov[sel], cfg)
+        _, rows, cols = p.shape
+        base[sel] = start + np.arange(len(sel)) * (rows * cols)
+        rows_k[sel], cols_k[sel], i0_k[sel] = rows, cols, i0
+        parts.append(p.reshape(-1))
+        start += p.size
+    return _Windows(np.concatenate(parts), base, rows_k, cols_k, i0_k)
+
+
 def _groups(lo: np.ndarray, hi: np.ndarray) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
     """Vehicles whose boxes [lo, hi] (K horizons, N, 2) overlap another's at the same horizon, grouped
     transitively.  Returns (horizon index, vehicle index, group label) of every member.
@@ -260,20 +330,21 @@ def _groups(lo: np.ndarray, hi: np.ndarray) -> tuple[np.ndarray, np.ndarray, np.
 
 
 def _atlas(
-    p: np.ndarray, i0: np.ndarray, group: np.ndarray, n_groups: int, overlap_only: bool = True
+    win: _Windows, group: np.ndarray, n_groups: int, overlap_only: bool = True
 ) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
     """Danger canvases of all groups at once, packed one after another in a flat "atlas".
 
-    ``p`` (M, rows, cols) windows at lattice offsets ``i0`` (M, 2), each in one of ``n_groups`` groups.
-    Returns the flat danger atlas, each group's canvas (lattice lo ix, iy, width, height) and its
-    start in the atlas.  A group's canvas covers all of its windows, the sums over their cells taken
-    by one bincount per sum for every group at once.  Most groups are two vehicles, though, and
-    danger needs two occupants: with ``overlap_only`` such a group's canvas is the intersection of
-    its two windows (elsewhere the formula gives 0, up to round-off), and its danger is computed
-    there directly, adding the same two terms in the same order as the bincount would.
+    ``win`` holds M windows, each in one of ``n_groups`` groups.  Returns the flat danger atlas, each
+    group's canvas (lattice lo ix, iy, width, height) and its start in the atlas.  A group's canvas
+    covers all of its windows, the sums over their cells taken by one bincount per sum for every
+    group at once.  Most groups are two vehicles, though, and danger needs two occupants: with
+    ``overlap_only`` such a group's canvas is the intersection of its two windows (elsewhere the
+    formula gives 0, up to round-off), and its danger is computed there directly, adding the same
+    two terms in the same order as the bincount would.
     """
-    m, rows, cols = p.shape
-    size_w = np.array([cols, rows])
+    m = len(win.i0)
+    i0 = win.i0
+    size_w = np.stack([win.cols, win.rows], axis=1)  # (M, 2) window sides (x, y) in cells
     lo = np.full((n_groups, 2), np.iinfo(np.int64).max)
     hi = np.full((n_groups, 2), np.iinfo(np.int64).min)
     np.minimum.at(lo, group, i0)
@@ -284,7 +355,7 @@ def _atlas(
         o = np.argsort(group[two], kind="stable")
         ab = two[o].reshape(-1, 2)  # (a, b), a < b: the bincount's order of the terms
         plo = np.maximum(i0[ab[:, 0]], i0[ab[:, 1]])
-        phi = np.minimum(i0[ab[:, 0]], i0[ab[:, 1]]) + size_w
+        phi = np.minimum(i0[ab[:, 0]] + size_w[ab[:, 0]], i0[ab[:, 1]] + size_w[ab[:, 1]])
         meet = np.all(phi > plo, axis=1)  # windows that do not meet: left to the general case
         pair_a, pair_b, pair_g = ab[meet, 0], ab[meet, 1], group[ab[meet, 0]]
         lo[pair_g], hi[pair_g] = plo[meet], phi[meet]
@@ -295,17 +366,29 @@ def _atlas(
     general = np.ones(m, dtype=bool)
     general[pair_a] = general[pair_b] = False
     if np.any(general):
-        k = np.nonzero(general)[0]
-        g = group[k]
-        off = i0[k] - lo[g]
-        w = wh[g, 0]
-        flat = (
-            start[g][:, None, None]
-            + (off[:, 1, None, None] + np.arange(rows)[None, :, None]) * w[:, None, None]
-            + off[:, 0, None, None]
-            + np.arange(cols)[None, None, :]
-        ).ravel()
-        pv = p[k].ravel()
+        gk = np.nonzero(general)[0]
+        shapes = win.rows[gk] * (1 << 32) + win.cols[gk]
+        flats, pvs = [], []
+        for shape in np.unique(shapes).tolist():  # one pass per window size (usually one)
+            k = gk[shapes == shape]
+            rows, cols = int(win.rows[k[0]]), int(win.cols[k[0]])
+            g = group[k]
+            off = i0[k] - lo[g]
+            w = wh[g, 0]
+            rr = np.arange(rows)[None, :, None]
+            cc = np.arange(cols)[None, None, :]
+            flats.append(
+                (
+                    start[g][:, None, None]
+                    + (off[:, 1, None, None] + rr) * w[:, None, None]
+                    + off[:, 0, None, None]
+                    + cc
+                ).ravel()
+            )
+            # one size: whole windows, a block copy each; else gathered from the flat store
+            flat_k = None if win.p3 is not None else (win.base[k][:, None, None] + rr * cols + cc).ravel()
+            pvs.append(win.p3[k].ravel() if flat_k is None else win.values[flat_k])
+        flat, pv = (flats[0], pvs[0]) if len(flats) == 1 else (np.concatenate(flats), np.concatenate(pvs))
         live = pv > 0
         flat, pv = flat[live], pv[live]
         ones = pv >= _ONE
@@ -324,9 +407,9 @@ def _atlas(
         terms = []
         for k in (pair_a, pair_b):
             # The pair's cells in window k (clamped where the padding runs past the window).
-            y = np.minimum(lo[pair_g, 1, None, None] - i0[k, 1, None, None] + rr, rows - 1)
-            x = np.minimum(lo[pair_g, 0, None, None] - i0[k, 0, None, None] + cc, cols - 1)
-            pk = p[k[:, None, None], y, x]
+            y = np.minimum(lo[pair_g, 1, None, None] - i0[k, 1, None, None] + rr, win.rows[k, None, None] - 1)
+            x = np.minimum(lo[pair_g, 0, None, None] - i0[k, 0, None, None] + cc, win.cols[k, None, None] - 1)
+            pk = win.p3[k[:, None, None], y, x] if win.p3 is not None else win.at(k[:, None, None], y, x)
             one = pk >= _ONE
             qk = np.where(one, 0.0, pk)
             terms.append((one, np.log1p(-qk), qk / (1.0 - qk)))
@@ -346,6 +429,12 @@ def danger_map(batch: VehicleBatch, cfg: DangerConfig | None = None, keep_grid: 
     k = len(hz)
     peak = np.zeros(k)
     peak_xy = np.full((k, 2), np.nan)
+    # A track younger than `predict_min_obs` fixes has a velocity that is mostly its prior: its 2 s
+    # covariance spans half the road, it would cost more than all the others together, and nothing
+    # may be predicted from it (the events ignore such pairs).  The map is of vehicles it can trust.
+    young = batch.n_obs < cfg.predict_min_obs
+    if young.any():
+        batch = batch.take(~young)
     c = cfg.cell_m
     n = len(batch)
     if n < 2 or k == 0:
@@ -367,8 +456,8 @@ def danger_map(batch: VehicleBatch, cfg: DangerConfig | None = None, keep_grid: 
     group_hz[group_all] = cand_k
     fp_all = batch.footprint[owner_all] + shift[owner_all, cand_k][:, None, :]
     cov_all = cov_k[owner_all, cand_k]
-    p, i0 = occupancy_windows(fp_all, cov_all, cfg)
-    danger, canvas, start = _atlas(p, i0, group_all, n_groups, overlap_only=not keep_grid)
+    win = _occupancy(fp_all, cov_all, cfg)
+    danger, canvas, start = _atlas(win, group_all, n_groups, overlap_only=not keep_grid)
     # Peak of each group (segments of the atlas), then of each horizon.
     gmax = np.maximum.reduceat(danger, start)
     for g in np.argsort(-gmax):
@@ -379,7 +468,6 @@ def danger_map(batch: VehicleBatch, cfg: DangerConfig | None = None, keep_grid: 
             r, col = divmod(int(np.argmax(danger[start[g] : start[g] + w * canvas[g, 3]])), int(w))
             peak_xy[kk] = (canvas[g, :2] + np.array([col, r]) + 0.5) * c
     preds: dict[tuple[int, int], CrashPrediction] = {}
-    _, rows, cols = p.shape
     for g in np.nonzero(gmax >= cfg.crash_danger)[0]:
         lo_idx, (w, h) = canvas[g, :2], canvas[g, 2:]
         dmap = danger[start[g] : start[g] + w * h].reshape(h, w)
@@ -391,11 +479,11 @@ def danger_map(batch: VehicleBatch, cfg: DangerConfig | None = None, keep_grid: 
             peaks = ndimage.maximum_position(dmap, labels, index=np.arange(1, nlab + 1))
         for rr, cc in peaks:
             # Who is there: each member's occupancy at the peak cell (0 outside its window).
-            lr = lo_idx[1] + rr - i0[sel, 1]
-            lc = lo_idx[0] + cc - i0[sel, 0]
-            inside = (lr >= 0) & (lr < rows) & (lc >= 0) & (lc < cols)
+            lr = lo_idx[1] + rr - win.i0[sel, 1]
+            lc = lo_idx[0] + cc - win.i0[sel, 0]
+            inside = (lr >= 0) & (lr < win.rows[sel]) & (lc >= 0) & (lc < win.cols[sel])
             occ = np.zeros(len(sel))
-            occ[inside] = p[sel[inside], lr[inside], lc[inside]]
+            occ[inside] = win.at(sel[inside], lr[inside], lc[inside])
             top = np.argsort(occ)[::-1][:2]
             pair = tuple(sorted(int(batch.ids[owner_all[sel[t]]]) for t in top))
             val = float(dmap[rr, cc])
@@ -426,7 +514,7 @@ def _refine_contacts(batch: VehicleBatch, preds: list[CrashPrediction], steps: i
     The horizons are coarse (a crash found at 1.5 s may begin at 0.9 s, 20 m before the overlap
     seen at 1.5 s), so the mean trajectories are interpolated finely up to the horizon and the
     first touching step gives ``contact_s`` and the location (midway between the two centres).
-    All predictions at once: one gap computation over (predictions x steps) footprint pairs.
+    All predictions at once: one touching test (`quads_touch`) over (predictions x steps) footprint pairs.
     """
     if not preds:
         return
@@ -445,7 +533,7 @@ def _refine_contacts(batch: VehicleBatch, preds: list[CrashPrediction], steps: i
         shifts.append(a + frac * (b - a) - batch.pos[k][:, None, :])  # (P, S, 2)
     fa = batch.footprint[ij[:, 0]][:, None] + shifts[0][:, :, None, :]  # (P, S, 4, 2)
     fb = batch.footprint[ij[:, 1]][:, None] + shifts[1][:, :, None, :]
-    touch = quad_distance(fa, fb) <= 0.0  # (P, S)
+    touch = quads_touch(fa.reshape(-1, 4, 2), fb.reshape(-1, 4, 2)).reshape(fa.shape[:2])  # (P, S)
     for p, pr in enumerate(preds):
         hit = np.nonzero(touch[p])[0]
         if len(hit):

@@ -445,7 +445,7 @@ class EventEngine:
             "pet_s": None,
             "drac_mps2": _num(pm.drac[i, j]),
             "headway_s": _num(hw),
-            "gap_m": float(pm.gap[i, j]),
+            "gap_m": pm.exact_gap(i, j),  # pm.gap is a lower bound for far pairs
             "speed_kmh": float(max(batch.speed[i], batch.speed[j]) * KMH),
             "delta_v_kmh": float(pm.delta_v[i, j] * KMH),
             "closing_mps": float(pm.closing[i, j]),
@@ -665,6 +665,8 @@ class EventEngine:
             # A prediction is about vehicles still apart and closing; touching ones are the
             # crash detector's business.
             if pm.gap[i, j] <= cfg.contact_gap_m or pm.closing[i, j] < cfg.predict_min_closing_mps:
+                continue
+            if pr.contact_s is not None and pr.contact_s < cfg.predict_min_lead_s:
                 continue
             if pm.angle[i, j] >= cfg.opposite_min_deg and not self._paths_meet(batch, i, j):
                 continue

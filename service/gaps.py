@@ -78,6 +78,43 @@ def _touching(q1: np.ndarray, q2: np.ndarray) -> np.ndarray:
     return np.any(hit, axis=(1, 2)) | _inside(q1[:, :1, :], q2)[:, 0] | _inside(q2[:, :1, :], q1)[:, 0]
 
 
+def quads_touch(q1: np.ndarray, q2: np.ndarray) -> np.ndarray:
+    """Whether quadrangles q1[p] and q2[p] (P, 4, 2) touch or overlap: ``quad_distance(q1, q2) == 0``, cheaper."""
+    q1 = np.asarray(q1, dtype=np.float64)
+    q2 = np.asarray(q2, dtype=np.float64)
+    if q1.shape != q2.shape or q1.ndim != 3 or q1.shape[1:] != (4, 2):
+        raise ValueError(f"quads_touch: expected two (P, 4, 2) arrays of quadrangles, got {q1.shape} and {q2.shape}")
+    return _touching(q1, q2)
+
+
+def pair_gaps(q1: np.ndarray, q2: np.ndarray) -> np.ndarray:
+    """Gaps (P,) between quadrangles q1[p] and q2[p] (P, 4, 2): `quad_distance` for a list of pairs, cheaper.
+
+    The 32 vertex-to-edge distances squared in a few (P, 4, 4) passes, and the touching test only for
+    the pairs whose bounding boxes overlap (no other pair can touch).
+    """
+    q1 = np.asarray(q1, dtype=np.float64)
+    q2 = np.asarray(q2, dtype=np.float64)
+    if q1.shape != q2.shape or q1.ndim != 3 or q1.shape[1:] != (4, 2):
+        raise ValueError(f"pair_gaps: expected two (P, 4, 2) arrays of quadrangles, got {q1.shape} and {q2.shape}")
+
+    def vertex_edge2(v: np.ndarray, q: np.ndarray) -> np.ndarray:
+        a = q[:, None, :, :]  # (P, 1, 4 edges, 2)
+        ab = q[:, _NEXT][:, None] - a
+        d = v[:, :, None, :] - a  # (P, 4 vertices, 4 edges, 2)
+        len2 = (ab**2).sum(axis=-1)
+        t = np.clip((d * ab).sum(axis=-1) / np.where(len2 > 0, len2, 1.0), 0.0, 1.0)
+        r = d - t[..., None] * ab
+        return (r**2).sum(axis=-1).min(axis=(1, 2))
+
+    out = np.sqrt(np.minimum(vertex_edge2(q1, q2), vertex_edge2(q2, q1)))
+    lo1, hi1, lo2, hi2 = q1.min(axis=1), q1.max(axis=1), q2.min(axis=1), q2.max(axis=1)
+    box = np.nonzero(np.all((lo1 <= hi2) & (lo2 <= hi1), axis=1))[0]
+    if len(box):
+        out[box[_touching(q1[box], q2[box])]] = 0.0
+    return out
+
+
 def quad_distance(q1: np.ndarray, q2: np.ndarray) -> np.ndarray:
     """Minimum distance between quadrangles q1, q2 (..., 4, 2), broadcast."""
     q1 = np.asarray(q1, dtype=np.float64)

@@ -19,7 +19,7 @@ from typing import TYPE_CHECKING
 import numpy as np
 
 from service.danger_config import DangerConfig
-from service.gaps import pairwise_gaps
+from service.gaps import pair_gaps, pairwise_gaps
 
 if TYPE_CHECKING:
     from service.kinematics import RoadKinematics
@@ -83,6 +83,22 @@ class VehicleBatch:
 
     def __len__(self) -> int:
         return len(self.ids)
+
+    def take(self, idx: np.ndarray) -> VehicleBatch:
+        """The batch of vehicles ``idx`` (indices or a boolean mask), in that order."""
+        return VehicleBatch(
+            ids=self.ids[idx],
+            cls=self.cls[idx],
+            pos=self.pos[idx],
+            vel=self.vel[idx],
+            acc=self.acc[idx],
+            speed=self.speed[idx],
+            footprint=self.footprint[idx],
+            pred_mean=self.pred_mean[idx],
+            pred_cov=self.pred_cov[idx],
+            horizons=self.horizons,
+            n_obs=self.n_obs[idx],
+        )
 
     @classmethod
     def from_kinematics(
@@ -208,6 +224,19 @@ class PairMeasures:
     headway: np.ndarray  # (N, N) s, row follower to column leader; inf elsewhere
     leader: np.ndarray  # (N,) index of each vehicle's leader, -1 for none
     heading: np.ndarray  # (N, 2) unit heading used (velocity direction, footprint axis when slow)
+    # Where False, ``gap`` is only a lower bound (the distance between the footprints' bounding boxes,
+    # beyond NEAR_GAP_M): every threshold applied to gaps is far below it.  None: all exact.
+    gap_exact: np.ndarray | None = None  # (N, N) bool
+    footprint: np.ndarray | None = None  # (N, 4, 2) m, for `exact_gap`
+
+    def exact_gap(self, i: int, j: int) -> float:
+        """The exact footprint gap of pair (i, j), computed on demand where ``gap`` holds a bound."""
+        if self.gap_exact is None or self.gap_exact[i, j] or self.footprint is None:
+            return float(self.gap[i, j])
+        g = float(pair_gaps(self.footprint[i][None], self.footprint[j][None])[0])
+        self.gap[i, j] = self.gap[j, i] = g  # asked once, kept
+        self.gap_exact[i, j] = self.gap_exact[j, i] = True
+        return g
 
 
 def headings(batch: VehicleBatch, min_speed_mps: float = 0.5) -> np.ndarray:
@@ -357,14 +386,69 @@ def time_headway(
     return hw, leader
 
 
+NEAR_GAP_M = 1.0  # pairs whose bounding boxes are closer get their exact gap in PairMeasures.gap
+DENSE_GAPS_MAX = 20  # up to this many vehicles every gap is computed exactly (cheaper than picking pairs)
+
+
+def near_gaps(footprints: np.ndarray, near_m: float = NEAR_GAP_M) -> tuple[np.ndarray, np.ndarray]:
+    """Footprint gaps (N, N), exact for pairs whose bounding boxes are within ``near_m``, else a lower bound.
+
+    The bound is the distance between the two bounding boxes (a footprint lies inside its box).
+    Returns (gaps, exact mask).  All pairs exactly cost a dense (4N, 4N) table; most pairs of a
+    busy frame are tens of metres apart, where no measure needs more than the bound.
+    """
+    fp = np.asarray(footprints, dtype=np.float64)
+    n = len(fp)
+    lo, hi = fp.min(axis=1), fp.max(axis=1)
+    gap = np.zeros((n, n))
+    for k in (0, 1):  # squared box separation along x, then y
+        d = np.maximum(lo[None, :, k] - hi[:, None, k], lo[:, None, k] - hi[None, :, k])
+        np.maximum(d, 0.0, out=d)
+        d *= d
+        gap += d
+    np.sqrt(gap, out=gap)
+    exact = gap <= near_m
+    i, j = np.nonzero(exact)
+    up = i < j
+    i, j = i[up], j[up]
+    if len(i):
+        g = pair_gaps(fp[i], fp[j])
+        gap[i, j] = g
+        gap[j, i] = g
+    np.fill_diagonal(gap, 0.0)
+    return gap, exact
+
+
 def pair_measures(batch: VehicleBatch, cfg: DangerConfig | None = None, gaps: np.ndarray | None = None) -> PairMeasures:
-    """Every surrogate safety measure that needs only the current frame, all pairs at once."""
+    """Every surrogate safety measure that needs only the current frame, all pairs at once.
+
+    Without ``gaps``, beyond DENSE_GAPS_MAX vehicles, the gaps are exact for pairs within NEAR_GAP_M
+    (contact and prediction tests), for pairs on a collision course (DRAC) and for each vehicle and
+    its leader (headway); elsewhere ``gap`` is a lower bound (``gap_exact`` False) and
+    `PairMeasures.exact_gap` gives the exact value on demand.
+    """
     cfg = cfg or DangerConfig()
     n = len(batch)
-    gap = pairwise_gaps(batch.footprint) if gaps is None else np.asarray(gaps, dtype=np.float64)
+    exact = None
+    if gaps is None and n <= DENSE_GAPS_MAX:
+        gap = pairwise_gaps(batch.footprint)  # few vehicles: the dense table is the cheaper
+    elif gaps is None:
+        gap, exact = near_gaps(batch.footprint, max(NEAR_GAP_M, cfg.contact_gap_m))
+    else:
+        gap = np.asarray(gaps, dtype=np.float64)
     if gap.shape != (n, n):
         raise ValueError(f"gaps: expected shape ({n}, {n}), got {gap.shape}")
+    # TTC needs the gap only to skip pairs that cannot meet within its horizon or touch already: a
+    # lower bound skips fewer, and the exact contact time of those is beyond the horizon anyway.
     ttc = swept_ttc(batch.footprint, batch.vel, gap, cfg)
+    if exact is not None:
+        course = np.isfinite(ttc) & ~exact
+        i, j = np.nonzero(np.triu(course, k=1))
+        if len(i):  # DRAC and the conflict records need these exactly
+            g = pair_gaps(batch.footprint[i], batch.footprint[j])
+            gap[i, j] = g
+            gap[j, i] = g
+            exact[i, j] = exact[j, i] = True
     with np.errstate(divide="ignore", invalid="ignore"):
         # DRAC = v_c² / (2 gap) with v_c = gap / TTC the mean closing speed until contact.
         drac = np.where(np.isfinite(ttc) & (ttc > 0), gap / (2.0 * ttc**2), np.nan)
@@ -377,6 +461,14 @@ def pair_measures(batch: VehicleBatch, cfg: DangerConfig | None = None, gaps: np
     head = headings(batch)
     angle = np.degrees(np.arccos(np.clip(head @ head.T, -1.0, 1.0)))
     hw, leader = time_headway(batch, head, cfg)
+    if exact is not None:
+        # each vehicle and its leader (close following reports their gap every frame): exact too
+        f = np.nonzero(leader >= 0)[0]
+        f = f[~exact[f, leader[f]]]
+        if len(f):
+            g = pair_gaps(batch.footprint[f], batch.footprint[leader[f]])
+            gap[f, leader[f]] = gap[leader[f], f] = g
+            exact[f, leader[f]] = exact[leader[f], f] = True
     return PairMeasures(
         gap=gap,
         ttc=ttc,
@@ -387,6 +479,8 @@ def pair_measures(batch: VehicleBatch, cfg: DangerConfig | None = None, gaps: np
         headway=hw,
         leader=leader,
         heading=head,
+        gap_exact=exact,
+        footprint=batch.footprint,
     )
 
 

@@ -280,6 +280,17 @@ def test_danger_map_predicts_a_rear_end_contact_ahead_of_time():
     assert res.peak[res.horizons <= 0.5].max() < 0.05  # nothing yet at 0.5 s
 
 
+def test_young_tracks_stay_out_of_the_danger_map():
+    """A track with fewer than `predict_min_obs` fixes has a velocity that is still mostly its prior: the same
+    rear-end course predicts nothing until both tracks are mature."""
+    cfg = DangerConfig()
+    young = batch([[0, 0], [14, 0]], [[20, 0], [10, 0]], n_obs=np.array([cfg.predict_min_obs - 1, 50]))
+    res = danger_map(young, cfg)
+    assert res.predictions == [] and res.max_danger == 0.0
+    mature = batch([[0, 0], [14, 0]], [[20, 0], [10, 0]], n_obs=np.array([cfg.predict_min_obs, 50]))
+    assert [p.pair for p in danger_map(mature, cfg).predictions] == [(1, 2)]
+
+
 def test_steady_flow_has_no_danger():
     # three lanes, 1.5 s headway at 90 km/h, uncertainty growing with the horizon
     pos = [[x, y] for y in (0.0, 3.5, 7.0) for x in (0.0, 37.5, 75.0)]
@@ -405,3 +416,42 @@ def test_batch_from_state_places_coasting_vehicles_where_the_filter_expects_them
     assert len(empty) == 0 and empty.pred_cov.shape == (0, 2, 2, 2)
     with pytest.raises(ValueError, match=r"footprint_rel must have shape \(3, 4, 2\)"):
         batch_from_state(kin, [1, 2, 3], rel[:2], ["car"] * 3, hz)
+
+
+def test_windows_batched_by_size_give_the_single_batch_results(monkeypatch):
+    # Ten follower/leader pairs closing at 12 m/s (each a crash prediction) on lanes far apart, and two
+    # young tracks whose 30 m spreads cover a lane of their own: padding every window to the young
+    # tracks' would more than double a large batch, so the windows are blurred by size class.  The
+    # map must not notice: the same predictions, peaks and contacts as one padded batch.
+    import service.danger_map as dmod
+
+    k = 10
+    lanes = 6.0 * np.arange(k)
+    pos = np.concatenate([np.stack([np.full(k, 0.0), lanes], 1), np.stack([np.full(k, 12.0), lanes], 1)])
+    vel = np.concatenate([np.tile([[20.0, 0.0]], (k, 1)), np.tile([[8.0, 0.0]], (k, 1))])
+    pos = np.concatenate([pos, [[0.0, 100.0], [5.0, 100.0]]])
+    vel = np.concatenate([vel, [[10.0, 0.0], [10.0, 0.0]]])
+    fp = np.stack([box_footprint(p, 4.5, 1.8) for p in pos])
+    b = VehicleBatch.from_kinematics(np.arange(1, 2 * k + 3), pos, vel, fp, horizons=[0.5, 1.0, 1.5])
+    b.pred_cov[-2:] = np.eye(2) * 30.0**2
+    batches = []
+    occupancy = dmod._occupancy
+
+    def spy(*args):
+        win = occupancy(*args)
+        batches.append(len(np.unique(win.rows * 100_000 + win.cols)))
+        return win
+
+    monkeypatch.setattr(dmod, "_occupancy", spy)
+    split = danger_map(b)
+    monkeypatch.setattr(dmod, "_SPLIT_CELLS", 1 << 40)
+    single = danger_map(b)
+    assert batches[0] >= 2 and batches[1] == 1  # by size class, then all padded to the largest
+    assert len(split.predictions) == k
+    assert [(p.pair, p.horizon_s, p.contact_s) for p in split.predictions] == [
+        (p.pair, p.horizon_s, p.contact_s) for p in single.predictions
+    ]
+    np.testing.assert_allclose([p.danger for p in split.predictions], [p.danger for p in single.predictions], rtol=1e-9)
+    # tail values (danger ~1e-5, a spread of one cell) move with the window's periodic wrap, as they
+    # always did with the frame's largest window: equal to 1e-4 absolute, the rest to round-off
+    np.testing.assert_allclose(split.peak, single.peak, rtol=1e-6, atol=1e-4)

@@ -516,3 +516,18 @@ def test_a_contact_with_a_brand_new_track_is_no_crash():
     assert not of(young, "crash_detected")
     alerts, _ = run(rear_end, 6.0)
     assert len(of(alerts, "crash_detected")) == 1
+
+
+def test_a_contact_too_close_to_warn_of_is_left_to_crash_detected():
+    """Vehicles first seen (as mature tracks) 0.2 s before they touch: a 'prediction' now would be box noise
+    and too late to act on; the crash itself is still reported."""
+    cfg = DangerConfig()
+    engine = EventEngine(cfg, camera="cam1")
+    alerts: list[Alert] = []
+    t0 = T_CONTACT - 0.2
+    for k in range(int(round(5.0 / DT)) + 1):
+        t = t0 + k * DT
+        alerts += engine.step(k, t, make_batch(rear_end(t), n_obs=50))
+    assert not of(alerts, "crash_predicted")
+    assert len(of(alerts, "crash_detected")) == 1
+    assert cfg.predict_min_lead_s > 0.0

@@ -8,7 +8,7 @@ import cv2
 import numpy as np
 import pytest
 
-from service.gaps import pairwise_gaps, quad_distance
+from service.gaps import pairwise_gaps, quad_distance, quads_touch
 
 
 def _orient(a, b, c) -> float:
@@ -155,3 +155,27 @@ def test_small_and_bad_inputs() -> None:
     g = pairwise_gaps(fp)
     assert np.all(np.isnan(g[2, :2])) and np.all(np.isnan(g[:2, 2]))
     np.testing.assert_allclose(g[:2, :2], [[0.0, 5.5], [5.5, 0.0]])
+
+
+def test_quads_touch_is_quad_distance_zero():
+    # Random boxes of every orientation, near each other (many touch, many do not), plus exact corner
+    # and edge contacts: the cheap test answers exactly where the distance is zero.
+    rng = np.random.default_rng(3)
+    n = 400
+    base = np.array([[-2.0, -0.9], [2.0, -0.9], [2.0, 0.9], [-2.0, 0.9]])
+
+    def boxes(centres: np.ndarray, angles: np.ndarray) -> np.ndarray:
+        c, s = np.cos(angles), np.sin(angles)
+        rot = np.stack([np.stack([c, -s], -1), np.stack([s, c], -1)], -2)  # (n, 2, 2)
+        return base[None] @ rot.transpose(0, 2, 1) + centres[:, None, :]
+
+    q1 = boxes(rng.uniform(-3, 3, (n, 2)), rng.uniform(0, np.pi, n))
+    q2 = boxes(rng.uniform(-3, 3, (n, 2)), rng.uniform(0, np.pi, n))
+    # corner on corner and edge on edge, exactly
+    q1[0], q2[0] = base, base + np.array([4.0, 1.8])
+    q1[1], q2[1] = base, base + np.array([0.0, 1.8])
+    touch = quads_touch(q1, q2)
+    np.testing.assert_array_equal(touch, quad_distance(q1, q2) == 0.0)
+    assert touch[0] and touch[1] and 0 < touch.sum() < n
+    with pytest.raises(ValueError, match=r"\(P, 4, 2\)"):
+        quads_touch(q1[:, :3], q2[:, :3])
