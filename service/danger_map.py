@@ -144,12 +144,14 @@ def occupancy_windows(
         0.5 * (cov[:, 0, 1] + cov[:, 1, 0])[:, None, None],
         cov[:, 1, 1][:, None, None],
     )
-    # The Gaussian's transfer function, factored: two exponentials on the axes' frequencies and one on
-    # their products only where the covariance is correlated (the same values up to round-off).
+    # The Gaussian's transfer function.  Uncorrelated, it factors into two exponentials on the axes'
+    # frequencies (cheaper); correlated, it must be one exponential of the whole (non-positive) quadratic
+    # form: factored, the cross term alone can overflow where the axis terms underflow (0 x inf = NaN).
     spec = _raster_spectra(fp, i0, rows, cols, c)
-    spec *= np.exp(-2.0 * np.pi**2 * syy * ky**2) * np.exp(-2.0 * np.pi**2 * sxx * kx**2)
     if np.any(sxy != 0.0):
-        spec *= np.exp(-4.0 * np.pi**2 * sxy * (ky * kx))
+        spec *= np.exp(-2.0 * np.pi**2 * (syy * ky**2 + sxx * kx**2 + 2.0 * sxy * (ky * kx)))
+    else:
+        spec *= np.exp(-2.0 * np.pi**2 * syy * ky**2) * np.exp(-2.0 * np.pi**2 * sxx * kx**2)
     # spec is this function's own temporary: the inverse may work in place (no internal copy).
     p = scipy.fft.irfft2(spec, s=(rows, cols), axes=(1, 2), overwrite_x=True)
     # FFT round-off (~1e-16) is no occupancy: snap it so that sharp footprints stay exactly 0 / 1.

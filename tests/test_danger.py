@@ -455,3 +455,15 @@ def test_windows_batched_by_size_give_the_single_batch_results(monkeypatch):
     # tail values (danger ~1e-5, a spread of one cell) move with the window's periodic wrap, as they
     # always did with the frame's largest window: equal to 1e-4 absolute, the rest to round-off
     np.testing.assert_allclose(split.peak, single.peak, rtol=1e-6, atol=1e-4)
+
+
+def test_strongly_correlated_wide_covariance_gives_finite_occupancy():
+    """A young track's 2 s covariance can be large and nearly degenerate along a diagonal: the blur's
+    transfer function must stay one exponential of a non-positive form, never 0 x inf."""
+    from service.danger_map import occupancy_windows
+
+    fp = box_footprint(np.array([0.0, 0.0]), L, W, 0.7)[None]
+    cov = np.array([[[60.0, -59.9], [-59.9, 60.0]]])
+    with np.errstate(over="raise", invalid="raise"):
+        p, _ = occupancy_windows(fp, cov, DangerConfig())
+    assert np.all(np.isfinite(p)) and 0.0 < p.max() <= 1.0
