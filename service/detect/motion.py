@@ -38,6 +38,7 @@ from service.types import VEHICLE_CLASSES, Detection
 
 SizeToClass = Callable[[np.ndarray, float], str]
 SETTLE_ABSORB_S = 1.5  # absorption time (s) right after the seeding
+SHADOW_SAMPLES = 4000  # candidate pixels a frame that feed the shadow histogram while it shows no band
 LIGHTING_TOLERANCE = 0.06  # candidates within this of the whole frame's brightness ratio are lighting
 
 
@@ -268,6 +269,9 @@ class MotionDetector:
             self.shadows.update(np.zeros(0), t)
             return
         pts = pts.reshape(-1, 2)
+        if self.shadows.ready and self.shadows.band is None and len(pts) > SHADOW_SAMPLES:
+            # No shadow band yet: the candidates only feed the histogram, and a sample of them does.
+            pts = pts[:: len(pts) // SHADOW_SAMPLES]
         xs, ys = pts[:, 0], pts[:, 1]
         bg = self._background()
         ratio = (small[ys, xs].sum(axis=1, dtype=np.float32) + 3.0) / (bg[ys, xs].sum(axis=1, dtype=np.float32) + 3.0)
