@@ -257,7 +257,7 @@ class _Vehicle:
     last_live: float = -math.inf  # last time vehicles passed it fast (its lane is live)
     decel: float = 0.0  # speed drop rate over decel_window_s, m/s²
 
-    def push(self, t: float, speed: float, vel: np.ndarray, window: float, heading: np.ndarray | None = None) -> None:
+    def push(self, t: float, speed: float, vel: np.ndarray, heading: np.ndarray, window: float) -> None:
         self.prev_speed = self.speeds[-1] if self.speeds else None
         self.prev_vel = self.vel
         self.times.append(t)
@@ -271,7 +271,7 @@ class _Vehicle:
         self.decel = (self.speeds[0] - speed) / dt if dt >= 0.5 * window else 0.0
         self.vel = vel
         if speed > 0.5:
-            self.heading = vel / speed if heading is None else heading
+            self.heading = heading
 
 
 @dataclass
@@ -431,7 +431,7 @@ class EventEngine:
             mem = self._vehicles.get(vid)
             if mem is None:
                 mem = self._vehicles[vid] = _Vehicle()
-            mem.push(t, sp, vel[k], w, head[k])
+            mem.push(t, sp, vel[k], head[k], w)
 
     @staticmethod
     def _mid(batch: VehicleBatch, i: int, j: int) -> tuple[float, float]:

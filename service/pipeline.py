@@ -201,11 +201,12 @@ class CameraPipeline:
             self.kinematics.update(ids, t, xy, meas_std=sd)
         known = set(self.kinematics.ids.tolist())
         report = np.array([tr.id for tr in tracks if tr.id in known and tr.id in self.records], dtype=np.int64)
-        if report.size:
-            report = report[self.kinematics.state(report).n_obs >= self.config.min_report_obs]
         cls_of = {tr.id: tr.cls for tr in tracks}
         rel = np.stack([self.records[i].footprint_rel for i in report.tolist()]) if report.size else np.zeros((0, 4, 2))
-        return batch_from_state(self.kinematics, report, rel, [cls_of[i] for i in report.tolist()], self.horizons)
+        classes = [cls_of[i] for i in report.tolist()]
+        return batch_from_state(
+            self.kinematics, report, rel, classes, self.horizons, min_obs=self.config.min_report_obs
+        )
 
     def _frame_state(self, frame_idx: int, t: float, batch: VehicleBatch, tracks: list[Track]) -> FrameState:
         boxes = {tr.id: tr.box for tr in tracks}

@@ -157,8 +157,9 @@ def batch_from_state(
     footprint_rel: np.ndarray,
     classes: np.ndarray | Sequence[str],
     horizons: np.ndarray | Sequence[float],
+    min_obs: int = 0,
 ) -> VehicleBatch:
-    """The frame's batch of vehicles ``ids`` from the kinematics: one state and one prediction call.
+    """The frame's batch of vehicles ``ids`` with at least ``min_obs`` fixes: one state, one prediction call.
 
     ``footprint_rel`` (N, 4, 2) are the footprints relative to their centres, ``classes`` (N,) the
     class names.  Horizon 0 is predicted along with ``horizons``: a coasting vehicle then stands
@@ -167,7 +168,16 @@ def batch_from_state(
     ids_a = np.asarray(ids, dtype=np.int64).reshape(-1)
     hz = np.asarray(horizons, dtype=np.float64).reshape(-1)
     n = len(ids_a)
-    if n == 0:
+    rel = np.asarray(footprint_rel, dtype=np.float64)
+    if rel.size == 0:
+        rel = rel.reshape(0, 4, 2)
+    if rel.shape != (n, 4, 2):
+        raise ValueError(f"batch_from_state: footprint_rel must have shape ({n}, 4, 2) for {n} ids, got {rel.shape}")
+    cls = np.asarray(classes, dtype=str).reshape(-1)
+    st = kin.state(ids_a) if n else None
+    keep = st.n_obs >= min_obs if st is not None else np.zeros(0, dtype=bool)
+    ids_a, rel, cls = ids_a[keep], rel[keep], cls[keep]
+    if st is None or len(ids_a) == 0:
         return VehicleBatch(
             ids=ids_a,
             cls=np.zeros(0, dtype=str),
@@ -181,25 +191,21 @@ def batch_from_state(
             horizons=hz,
             n_obs=np.zeros(0, dtype=np.int64),
         )
-    rel = np.asarray(footprint_rel, dtype=np.float64)
-    if rel.shape != (n, 4, 2):
-        raise ValueError(f"batch_from_state: footprint_rel must have shape ({n}, 4, 2) for {n} ids, got {rel.shape}")
-    st = kin.state(ids_a)
     mean, cov = kin.predict(np.concatenate([[0.0], hz]), ids_a)
     pos = mean[:, 0, :]
     return VehicleBatch(
         ids=ids_a,
-        cls=np.asarray(classes, dtype=str),
+        cls=cls,
         pos=pos,
-        vel=st.vel,
-        acc=st.acc,
-        speed=st.speed,
+        vel=st.vel[keep],
+        acc=st.acc[keep],
+        speed=st.speed[keep],
         footprint=rel + pos[:, None, :],
         pred_mean=mean[:, 1:],
         pred_cov=cov[:, 1:],
         horizons=hz,
         # what the safety measures may trust: fixes since the track last jumped onto another blob
-        n_obs=st.n_steady,
+        n_obs=st.n_steady[keep],
     )
 
 
@@ -233,10 +239,8 @@ class PairMeasures:
         """The exact footprint gap of pair (i, j), computed on demand where ``gap`` holds a bound."""
         if self.gap_exact is None or self.gap_exact[i, j] or self.footprint is None:
             return float(self.gap[i, j])
-        g = float(pair_gaps(self.footprint[i][None], self.footprint[j][None])[0])
-        self.gap[i, j] = self.gap[j, i] = g  # asked once, kept
-        self.gap_exact[i, j] = self.gap_exact[j, i] = True
-        return g
+        _set_exact_gaps(self.gap, self.gap_exact, self.footprint, np.array([i]), np.array([j]))  # asked once, kept
+        return float(self.gap[i, j])
 
 
 def headings(batch: VehicleBatch, min_speed_mps: float = 0.5) -> np.ndarray:
@@ -386,6 +390,14 @@ def time_headway(
     return hw, leader
 
 
+def _set_exact_gaps(gap: np.ndarray, exact: np.ndarray, fp: np.ndarray, i: np.ndarray, j: np.ndarray) -> None:
+    """Write the exact gaps of pairs (i[k], j[k]) into the symmetric ``gap`` table and mark them exact."""
+    if len(i):
+        g = pair_gaps(fp[i], fp[j])
+        gap[i, j] = gap[j, i] = g
+        exact[i, j] = exact[j, i] = True
+
+
 NEAR_GAP_M = 1.0  # pairs whose bounding boxes are closer get their exact gap in PairMeasures.gap
 DENSE_GAPS_MAX = 20  # up to this many vehicles every gap is computed exactly (cheaper than picking pairs)
 
@@ -408,13 +420,8 @@ def near_gaps(footprints: np.ndarray, near_m: float = NEAR_GAP_M) -> tuple[np.nd
         gap += d
     np.sqrt(gap, out=gap)
     exact = gap <= near_m
-    i, j = np.nonzero(exact)
-    up = i < j
-    i, j = i[up], j[up]
-    if len(i):
-        g = pair_gaps(fp[i], fp[j])
-        gap[i, j] = g
-        gap[j, i] = g
+    i, j = np.nonzero(np.triu(exact, k=1))
+    _set_exact_gaps(gap, exact, fp, i, j)
     np.fill_diagonal(gap, 0.0)
     return gap, exact
 
@@ -443,12 +450,8 @@ def pair_measures(batch: VehicleBatch, cfg: DangerConfig | None = None, gaps: np
     ttc = swept_ttc(batch.footprint, batch.vel, gap, cfg)
     if exact is not None:
         course = np.isfinite(ttc) & ~exact
-        i, j = np.nonzero(np.triu(course, k=1))
-        if len(i):  # DRAC and the conflict records need these exactly
-            g = pair_gaps(batch.footprint[i], batch.footprint[j])
-            gap[i, j] = g
-            gap[j, i] = g
-            exact[i, j] = exact[j, i] = True
+        # DRAC and the conflict records need these exactly
+        _set_exact_gaps(gap, exact, batch.footprint, *np.nonzero(np.triu(course, k=1)))
     with np.errstate(divide="ignore", invalid="ignore"):
         # DRAC = v_c² / (2 gap) with v_c = gap / TTC the mean closing speed until contact.
         drac = np.where(np.isfinite(ttc) & (ttc > 0), gap / (2.0 * ttc**2), np.nan)
@@ -465,10 +468,7 @@ def pair_measures(batch: VehicleBatch, cfg: DangerConfig | None = None, gaps: np
         # each vehicle and its leader (close following reports their gap every frame): exact too
         f = np.nonzero(leader >= 0)[0]
         f = f[~exact[f, leader[f]]]
-        if len(f):
-            g = pair_gaps(batch.footprint[f], batch.footprint[leader[f]])
-            gap[f, leader[f]] = gap[leader[f], f] = g
-            exact[f, leader[f]] = exact[leader[f], f] = True
+        _set_exact_gaps(gap, exact, batch.footprint, f, leader[f])
     return PairMeasures(
         gap=gap,
         ttc=ttc,

@@ -66,31 +66,17 @@ def test_eval_scores_the_scene_against_truth(rear_end: tuple[Path, Path]) -> Non
 
 def test_analyze_rejects_bad_input_clearly(tmp_path: Path, rear_end: tuple[Path, Path]) -> None:
     scene, _ = rear_end
-    res = _cli("analyze", str(tmp_path / "missing.mp4"), "-c", str(scene / "calibration.json"), "-o", str(tmp_path))
+
+    def analyze(video: Path, cal: Path, *extra: str):
+        return _cli("analyze", str(video), "-c", str(cal), "-o", str(tmp_path), *extra)
+
+    res = analyze(tmp_path / "missing.mp4", scene / "calibration.json")
     assert res.returncode == 2 and "does not exist" in res.stderr
     bad_cal = tmp_path / "cal.json"
     bad_cal.write_text(json.dumps({"vp1": [10, 10], "vp2": [20, 10], "pp": [480, 270], "scale": 1}))
-    res = _cli("analyze", str(scene / "video.mp4"), "-c", str(bad_cal), "-o", str(tmp_path))
+    res = analyze(scene / "video.mp4", bad_cal)
     assert res.returncode == 2 and ">= 0" in res.stderr
-    res = _cli(
-        "analyze",
-        str(scene / "video.mp4"),
-        "-c",
-        str(scene / "calibration.json"),
-        "-o",
-        str(tmp_path),
-        "--detector",
-        "onnx",
-    )
+    res = analyze(scene / "video.mp4", scene / "calibration.json", "--detector", "onnx")
     assert res.returncode == 2 and "--model" in res.stderr
-    res = _cli(
-        "analyze",
-        str(scene / "video.mp4"),
-        "-c",
-        str(scene / "calibration.json"),
-        "-o",
-        str(tmp_path),
-        "--roi",
-        "[[1,2]]",
-    )
+    res = analyze(scene / "video.mp4", scene / "calibration.json", "--roi", "[[1,2]]")
     assert res.returncode == 2 and "polygon" in res.stderr

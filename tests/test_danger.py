@@ -467,3 +467,19 @@ def test_strongly_correlated_wide_covariance_gives_finite_occupancy():
     with np.errstate(over="raise", invalid="raise"):
         p, _ = occupancy_windows(fp, cov, DangerConfig())
     assert np.all(np.isfinite(p)) and 0.0 < p.max() <= 1.0
+
+
+def test_batch_from_state_leaves_out_vehicles_with_too_few_fixes():
+    from service.kinematics import RoadKinematics
+    from service.safety import batch_from_state
+
+    kin = RoadKinematics()
+    for f in range(4):
+        ids = [1, 2] if f < 2 else [1, 2, 3]  # vehicle 3 appears late: 2 fixes
+        kin.update(ids, f * 0.04, np.array([[10.0 * k + f, 1.75] for k in ids]))
+    rel = np.stack([box_footprint([0.0, 0.0], 4.5, 1.8)] * 3)
+    b = batch_from_state(kin, [3, 1, 2], rel, ["bus", "car", "truck"], np.array([0.5]), min_obs=3)
+    assert b.ids.tolist() == [1, 2] and b.cls.tolist() == ["car", "truck"]
+    np.testing.assert_allclose(b.vel, kin.state([1, 2]).vel)
+    none = batch_from_state(kin, [3], rel[:1], ["bus"], np.array([0.5]), min_obs=3)
+    assert len(none) == 0
