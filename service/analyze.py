@@ -9,9 +9,11 @@ from __future__ import annotations
 
 import json
 import time
-from collections.abc import Callable
+from collections.abc import Callable, Iterator
+from contextlib import closing
 from dataclasses import dataclass, field
 from pathlib import Path
+from typing import Any
 
 import cv2
 import numpy as np
@@ -20,7 +22,8 @@ from service.annotate import annotate_frame
 from service.calibration import Calibration
 from service.detect.base import Detector
 from service.pipeline import STAGES, CameraPipeline, PipelineConfig
-from service.video import frames
+from service.types import Detection
+from service.video import frames, in_thread
 
 ProgressFn = Callable[[int, int], None]
 
@@ -55,20 +58,41 @@ def analyze_video(
     annotated: str | Path | None = None,
     max_frames: int | None = None,
     progress: ProgressFn | None = None,
+    *,
+    overlap: bool = True,
 ) -> AnalyzeSummary:
+    """Run the pipeline over `video` and write its outputs into `out_dir` (see the module's doc).
+
+    With `overlap` (the default) three threads share the work: decoding (with the detector's
+    `prepare`, its downscaling, when it has one), detection, and the rest of the pipeline, each a few
+    frames ahead of the next.  The detector still sees every frame once, in order, so the outputs are
+    those of the plain loop (``overlap=False``); the per-stage times in timing.json are then work per
+    frame of stages that run side by side, and add up to more than the wall time per frame.
+    """
     out = Path(out_dir)
     out.mkdir(parents=True, exist_ok=True)
-    info, stream = frames(video, max_frames)
+    prepare = getattr(detector, "prepare", None) if overlap else None
+    info, decoded = frames(video, max_frames, prepare=prepare if callable(prepare) else None)
     total = info.frames if max_frames is None else min(max_frames, info.frames or max_frames)
-    pipeline = CameraPipeline(cal, detector, config)
+    handed = _HandedDetections()
+    pipeline = CameraPipeline(cal, handed if overlap else detector, config)
+    stream = in_thread(_detected(detector, decoded), prefetch=4, name="detect") if overlap else decoded
     cars: dict[int, CarTrack] = {}
     stage_ms = dict.fromkeys(("decode", *STAGES, "write"), 0.0)
     writer: cv2.VideoWriter | None = None
     n = n_alerts = 0
     t_start = time.perf_counter()
-    with (out / "states.jsonl").open("w") as states_f, (out / "alerts.jsonl").open("w") as alerts_f:
-        for idx, t, frame, decode_ms in stream:
+    with (
+        closing(stream),  # on an error too: the decode and detect threads stop
+        (out / "states.jsonl").open("w") as states_f,
+        (out / "alerts.jsonl").open("w") as alerts_f,
+    ):
+        for item in stream:
+            idx, t, frame, decode_ms = item[:4]
             stage_ms["decode"] += decode_ms
+            if overlap:
+                handed.hand(frame, item[4])
+                stage_ms["detect"] += item[5]
             res = pipeline.process(frame, t, idx)
             for k, v in res.timing_ms.items():
                 stage_ms[k] += v
@@ -140,6 +164,34 @@ def analyze_video(
     }
     (out / "timing.json").write_text(json.dumps(timing, indent=1))
     return summary
+
+
+class _HandedDetections:
+    """Detector stand-in for `CameraPipeline`: returns the detections computed ahead for this very frame."""
+
+    def __init__(self) -> None:
+        self._frame: np.ndarray | None = None
+        self._dets: list[Detection] = []
+
+    def hand(self, frame: np.ndarray, dets: list[Detection]) -> None:
+        self._frame, self._dets = frame, dets
+
+    def detect(self, frame: np.ndarray, t: float) -> list[Detection]:
+        if frame is not self._frame:
+            raise RuntimeError("the pipeline asked for detections of a frame it was not handed")
+        dets, self._frame, self._dets = self._dets, None, []
+        return dets
+
+
+def _detected(
+    detector: Detector, decoded: Iterator[tuple[int, float, np.ndarray, float, Any]]
+) -> Iterator[tuple[int, float, np.ndarray, float, list[Detection], float]]:
+    """Decoded frames with their detections and the detector's ms (frames in order: its state follows)."""
+    with closing(decoded):
+        for idx, t, frame, decode_ms, prepared in decoded:
+            t0 = time.perf_counter()
+            dets = detector.detect(frame, t) if prepared is None else detector.detect(frame, t, prepared=prepared)
+            yield idx, t, frame, decode_ms, dets, (time.perf_counter() - t0) * 1e3
 
 
 def load_roi(value: str | None) -> list[list[float]] | None:

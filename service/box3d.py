@@ -33,6 +33,7 @@ its centre projected to the road is the vehicle's position.
 
 from __future__ import annotations
 
+import weakref
 from dataclasses import dataclass
 
 import cv2
@@ -68,6 +69,17 @@ _FAM6 = np.repeat(np.arange(3), 2)
 _AXES6 = np.repeat(_FAMILY_AXES, 2, axis=0)  # (6, 2): the two road axes of each tangent
 _PZ6 = np.where(_AXES6[:, 1] == 2, 1.0, 0.0)  # camera point's second coordinate, in units of h
 _FREE = np.array([0, 1, 2, 3, 5])  # unknown bounds: z0 is fixed on the road
+_FAM_I = np.arange(3)[:, None, None]  # index grids picking each family's axes out of its rays
+_SIDE_I = np.arange(2)[None, :, None]
+# The corner tangent r touches, by which of its normal's two components are negative (the high bound on
+# that axis; the family's own axis is free and taken at its low bound).
+_TOUCHED = np.zeros((6, 2, 2), dtype=np.int64)
+for _r in range(6):
+    for _a in range(2):
+        for _b in range(2):
+            _bits = [0, 0, 0]
+            _bits[_AXES6[_r, 0]], _bits[_AXES6[_r, 1]] = _a, _b
+            _TOUCHED[_r, _a, _b] = _CORNER_LUT[tuple(_bits)]
 # The 12 edges as corner pairs, grouped by the vanishing point they pass through.
 EDGES_U = ((0, 1), (3, 2), (4, 5), (7, 6))
 EDGES_V = ((1, 2), (0, 3), (5, 6), (4, 7))
@@ -151,6 +163,17 @@ def _hull(pts: np.ndarray) -> np.ndarray:
     return hull
 
 
+_FRAMES: weakref.WeakKeyDictionary[Calibration, tuple[np.ndarray, np.ndarray]] = weakref.WeakKeyDictionary()
+
+
+def _frame_of(cal: Calibration) -> tuple[np.ndarray, np.ndarray]:
+    """`_basis` and the homogeneous vanishing points of a calibration, built once (it is frozen)."""
+    got = _FRAMES.get(cal)
+    if got is None:
+        got = _FRAMES[cal] = (_basis(cal), cal.vanishing_points_h())
+    return got
+
+
 def _rays_road(cal: Calibration, pts: np.ndarray, basis: np.ndarray) -> np.ndarray:
     """Camera rays of image points (..., 2) in road-frame components (..., 3): e_u, e_v, up."""
     return (pts - cal.pp) @ basis[:, :2].T + cal.focal * basis[:, 2]
@@ -175,7 +198,7 @@ class _Batch:
 def _fit_hulls(cal: Calibration, hulls: list[np.ndarray], offset_px: float, batch: _Batch) -> list[Box3D | None]:
     """Vectorised fit of many convex hulls at once (boxes whose fit fails come back None)."""
     nb = len(hulls)
-    basis = _basis(cal)
+    basis, vps = _frame_of(cal)
     h = abs(cal.offset)
     hmax = max(len(q) for q in hulls)
     # Pad each hull by repeating its first vertex: duplicates change no extreme angle.
@@ -196,7 +219,7 @@ def _fit_hulls(cal: Calibration, hulls: list[np.ndarray], offset_px: float, batc
     m /= np.where(mn > 1e-12, mn, 1.0)[..., None]
     ang = np.arctan2(m[:, :, None, 0] * d[..., 1] - m[:, :, None, 1] * d[..., 0], np.einsum("bfk,bfhk->bfh", m, d))
     i_lo, i_hi = ang.argmin(axis=2), ang.argmax(axis=2)
-    spread = np.take_along_axis(ang, i_hi[..., None], 2)[..., 0] - np.take_along_axis(ang, i_lo[..., None], 2)[..., 0]
+    spread = ang.max(axis=2) - ang.min(axis=2)
     batch.fail(
         np.any((spread >= np.pi - 1e-9) | (mn <= 1e-12), axis=1),
         "a vanishing point lies inside or on the contour, so no tangent lines pass through it; "
@@ -204,7 +227,6 @@ def _fit_hulls(cal: Calibration, hulls: list[np.ndarray], offset_px: float, batc
     )
     idx = np.stack([i_lo, i_hi], axis=2)  # (B, 3, 2)
     touch = P[np.arange(nb)[:, None, None], idx]  # (B, 3, 2, 2) image points where tangents touch
-    vps = cal.vanishing_points_h()
     if offset_px:
         # Move each touching point outwards, perpendicular to its image tangent line; the
         # line's direction toward the vanishing point is homogeneous-safe: vp_xy - vp_w * p.
@@ -216,7 +238,7 @@ def _fit_hulls(cal: Calibration, hulls: list[np.ndarray], offset_px: float, batc
         out = np.where(np.einsum("bfjk,bfjk->bfj", nrm, touch - centre) < 0, -1.0, 1.0)
         touch = touch + (offset_px * out)[..., None] * nrm
     rt = _rays_road(cal, touch, basis)  # (B, 3, 2, 3)
-    dsel = np.take_along_axis(rt, _FAMILY_AXES[None, :, None, :], axis=3)  # (B, 3, 2, 2)
+    dsel = rt[:, _FAM_I, _SIDE_I, _FAMILY_AXES[:, None, :]]  # (B, 3, 2, 2): each family's two road axes
     # Normal: the low tangent turned counter-clockwise, the high one clockwise, so that the
     # vehicle's rays lie on the positive side of both.
     n = np.stack([-dsel[..., 1], dsel[..., 0]], axis=-1)
@@ -225,7 +247,8 @@ def _fit_hulls(cal: Calibration, hulls: list[np.ndarray], offset_px: float, batc
     # --- one linear equation per tangent in the bounds (x0, x1, y0, y1, z0, z1) ----------
     # The supporting line n·(q - P) = 0 touches the corner that minimises n·q: the low bound
     # on an axis where n is positive, the high bound where it is negative.
-    bound = 2 * _AXES6[None] + (n < 0)  # (B, 6, 2)
+    high = (n < 0).astype(np.int64)  # which bound of each axis the tangent touches
+    bound = 2 * _AXES6[None] + high  # (B, 6, 2)
     A = np.zeros((nb, 6, 6))
     bi, ri = np.arange(nb)[:, None], np.arange(6)[None, :]
     A[bi, ri, bound[..., 0]] = n[..., 0]
@@ -249,8 +272,8 @@ def _fit_hulls(cal: Calibration, hulls: list[np.ndarray], offset_px: float, batc
         good = s[:, -1] > 1e-9 * s[:, 0]
         coef = np.einsum("bri,br->bi", U, rhs * w) / np.where(good[:, None], s, 1.0)
         sol[:, _FREE] = np.einsum("bij,bi->bj", Vt, coef)
-        q0 = np.take_along_axis(sol, bound[..., 0], 1)
-        q1 = np.take_along_axis(sol, bound[..., 1], 1) - pz
+        q0 = sol[bi, bound[..., 0]]
+        q1 = sol[bi, bound[..., 1]] - pz
         w = prior / np.maximum(np.sqrt(q0 * q0 + q1 * q1), 1e-6 * max(h, 1.0))
     batch.fail(~good, "the tangent lines do not determine a box (degenerate view of the vehicle)")
     x0, x1, y0, y1, z1 = sol[:, 0], sol[:, 1], sol[:, 2], sol[:, 3], sol[:, 5]
@@ -272,11 +295,13 @@ def _fit_hulls(cal: Calibration, hulls: list[np.ndarray], offset_px: float, batc
     corners = cal.pp + cal.focal * X[..., :2] / zc
     # Residual: pixel distance of each touching corner from its tangent line.  The bound on
     # the family's own axis is free (both ends of that edge lie on the line): take the low.
-    pick = np.zeros((nb, 6, 3), dtype=np.int64)
-    np.put_along_axis(pick, np.broadcast_to(_AXES6, (nb, 6, 2)), bound - 2 * _AXES6, axis=2)
-    pc = corners[bi, _CORNER_LUT[pick[..., 0], pick[..., 1], pick[..., 2]]]  # (B, 6, 2)
+    pc = corners[bi, _TOUCHED[ri, high[..., 0], high[..., 1]]]  # (B, 6, 2)
+    # Image line through each touching point (x, y, 1) and its vanishing point: their cross product,
+    # written out (np.cross's own sequence of products, without building the homogeneous points).
     th = touch.reshape(nb, 6, 2)
-    lines = np.cross(np.concatenate([th, np.ones((nb, 6, 1))], axis=2), vps[_FAM6][None])
+    tx, ty = th[..., 0], th[..., 1]
+    vx, vy, vz = (vps[_FAM6, k] for k in range(3))
+    lines = np.stack([ty * vz - vy, vx - tx * vz, tx * vy - ty * vx], axis=-1)
     lines /= np.hypot(lines[..., 0], lines[..., 1])[..., None]
     resid = np.sqrt(np.mean((lines[..., 0] * pc[..., 0] + lines[..., 1] * pc[..., 1] + lines[..., 2]) ** 2, axis=1))
     ok = batch.ok

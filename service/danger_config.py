@@ -84,6 +84,11 @@ class DangerConfig(BaseModel):
     impact_decel_mps2: Pos = Field(4.5, description="reported: the steepest speed drop after the contact")
     decel_window_s: Pos = Field(0.3, description="speed drop measured over this window")
     impact_window_s: Pos = Field(5.0, description="the impact signature must come within this of the first contact")
+    impact_onset_s: Pos = Field(
+        1.5,
+        description="... and begin within this of the pair's last touch: an impact slows a vehicle at once, a"
+        " vehicle braking for a queue seconds after brushing past another's outline is no impact",
+    )
     impact_drop_frac: Annotated[float, Field(gt=0, le=1)] = Field(
         0.5, description="impact signature: a vehicle of the pair loses this fraction of its speed at contact ..."
     )
@@ -104,6 +109,16 @@ class DangerConfig(BaseModel):
     )
     crash_site_m: NonNeg = Field(20.0, description="crashes this close to an open crash incident update it")
     min_impact_dv_kmh: NonNeg = Field(3.0, description="relative speed at contact below this is no impact")
+    contact_max_pos_std_m: Pos = Field(
+        1.0,
+        description="a contact counts between vehicles whose positions are known to this (std, at the first"
+        " prediction horizon) or better: a fifth of a car; far away or coasting, footprints touch by chance",
+    )
+    max_contact_overlap: Annotated[float, Field(gt=0, le=1)] = Field(
+        0.6,
+        description="footprints that came to overlap by more than this fraction of the smaller one were one"
+        " outline inside another (a blob of a bus, an occluded car): colliding bodies do not interpenetrate",
+    )
 
     # --- stopped vehicle ------------------------------------------------------------------------
     stopped_speed_kmh: NonNeg = Field(2.0, description="a vehicle this slow is stopped")

@@ -247,6 +247,13 @@ class _Windows:
     i0: np.ndarray  # (M, 2) int
     p3: np.ndarray | None = None  # (M, rows, cols) view of ``values`` when all windows have one size
 
+    def window(self, k: int) -> np.ndarray:
+        """Window k as a (rows, cols) view."""
+        if self.p3 is not None:
+            return self.p3[k]
+        r, c = int(self.rows[k]), int(self.cols[k])
+        return self.values[self.base[k] : self.base[k] + r * c].reshape(r, c)
+
     def at(self, k: np.ndarray, r: np.ndarray, c: np.ndarray) -> np.ndarray:
         """Occupancy of window k at its cell (r, c), all broadcast (the cells must lie in the windows)."""
         return self.values[self.base[k] + r * self.cols[k] + c]
@@ -311,6 +318,13 @@ def _groups(lo: np.ndarray, hi: np.ndarray) -> tuple[np.ndarray, np.ndarray, np.
         return e, e, e
     u, v = kk * n + a, kk * n + b
     nodes = np.unique(np.concatenate([u, v]))
+    if len(nodes) == 2 * len(u):
+        # Disjoint pairs (the usual frame): the union-find below would make each pair's second node
+        # the root of its first; the same labels without the loop.
+        roots = nodes.copy()
+        roots[np.searchsorted(nodes, u)] = v
+        _, labels = np.unique(roots, return_inverse=True)
+        return nodes // n, nodes % n, labels.reshape(-1).astype(np.int64)
     # Union-find over the (few) overlapping pairs.
     parent = dict.fromkeys(nodes.tolist())
     for x in parent:
@@ -365,9 +379,19 @@ def _atlas(
     size = wh[:, 0] * wh[:, 1]
     start = np.concatenate([[0], np.cumsum(size)[:-1]])
     total = int(size.sum())
+    danger = np.zeros(total)
     general = np.ones(m, dtype=bool)
     general[pair_a] = general[pair_b] = False
     if np.any(general):
+        # The sums are taken on the general groups' canvases only, packed in their own atlas: the
+        # pairs' canvases are filled below, and each cell's sum adds the same terms in the same order.
+        is_gen = np.ones(n_groups, dtype=bool)
+        is_gen[pair_g] = False
+        gen_g = np.nonzero(is_gen)[0]
+        gen_size = size[gen_g]
+        gen_start = np.zeros(n_groups, dtype=np.int64)
+        gen_start[gen_g] = np.concatenate([[0], np.cumsum(gen_size)[:-1]])
+        gen_total = int(gen_size.sum())
         gk = np.nonzero(general)[0]
         shapes = win.rows[gk] * (1 << 32) + win.cols[gk]
         flats, pvs = [], []
@@ -381,7 +405,7 @@ def _atlas(
             cc = np.arange(cols)[None, None, :]
             flats.append(
                 (
-                    start[g][:, None, None]
+                    gen_start[g][:, None, None]
                     + (off[:, 1, None, None] + rr) * w[:, None, None]
                     + off[:, 0, None, None]
                     + cc
@@ -395,30 +419,35 @@ def _atlas(
         flat, pv = flat[live], pv[live]
         ones = pv >= _ONE
         q = np.where(ones, 0.0, pv)
-        c1 = np.bincount(flat, weights=ones, minlength=total)
-        log0 = np.bincount(flat, weights=np.log1p(-q), minlength=total)
-        ratio = np.bincount(flat, weights=q / (1.0 - q), minlength=total)
-        danger = _danger_from_sums(c1, log0, ratio)
-    else:
-        danger = np.zeros(total)
+        c1 = np.bincount(flat, weights=ones, minlength=gen_total)
+        log0 = np.bincount(flat, weights=np.log1p(-q), minlength=gen_total)
+        ratio = np.bincount(flat, weights=q / (1.0 - q), minlength=gen_total)
+        d_gen = _danger_from_sums(c1, log0, ratio)
+        if gen_total == total:
+            danger = d_gen
+        else:
+            danger[np.repeat(start[gen_g] - gen_start[gen_g], gen_size) + np.arange(gen_total)] = d_gen
     if len(pair_g):
-        pw, ph = wh[pair_g, 0], wh[pair_g, 1]
-        rr = np.arange(ph.max())[None, :, None]
-        cc = np.arange(pw.max())[None, None, :]
-        valid = (rr < ph[:, None, None]) & (cc < pw[:, None, None])
-        terms = []
-        for k in (pair_a, pair_b):
-            # The pair's cells in window k (clamped where the padding runs past the window).
-            y = np.minimum(lo[pair_g, 1, None, None] - i0[k, 1, None, None] + rr, win.rows[k, None, None] - 1)
-            x = np.minimum(lo[pair_g, 0, None, None] - i0[k, 0, None, None] + cc, win.cols[k, None, None] - 1)
-            pk = win.p3[k[:, None, None], y, x] if win.p3 is not None else win.at(k[:, None, None], y, x)
-            one = pk >= _ONE
-            qk = np.where(one, 0.0, pk)
-            terms.append((one, np.log1p(-qk), qk / (1.0 - qk)))
-        (o1, l1, r1), (o2, l2, r2) = terms
-        d = _danger_from_sums((0.0 + o1) + o2, (0.0 + l1) + l2, (0.0 + r1) + r2)
-        flat = start[pair_g][:, None, None] + rr * pw[:, None, None] + cc
-        danger[flat[valid]] = d[valid]
+        # Only the cells of each pair's canvas, row-major: a rectangle of each of its two windows.
+        y0a, x0a = (lo[pair_g, 1] - i0[pair_a, 1]).tolist(), (lo[pair_g, 0] - i0[pair_a, 0]).tolist()
+        y0b, x0b = (lo[pair_g, 1] - i0[pair_b, 1]).tolist(), (lo[pair_g, 0] - i0[pair_b, 0]).tolist()
+        hs, ws = wh[pair_g, 1].tolist(), wh[pair_g, 0].tolist()
+        parts = []
+        for win_k, y0, x0 in ((pair_a.tolist(), y0a, x0a), (pair_b.tolist(), y0b, x0b)):
+            for k, ya, xa, h, w in zip(win_k, y0, x0, hs, ws, strict=True):
+                parts.append(win.window(k)[ya : ya + h, xa : xa + w].ravel())
+        pk = np.concatenate(parts)
+        one = pk >= _ONE
+        qk = np.where(one, 0.0, pk)
+        lk, rk = np.log1p(-qk), qk / (1.0 - qk)
+        h = len(pk) // 2
+        d = _danger_from_sums((0.0 + one[:h]) + one[h:], (0.0 + lk[:h]) + lk[h:], (0.0 + rk[:h]) + rk[h:])
+        if len(pair_g) == n_groups:  # the canvases are the pairs', in order
+            danger = d
+        else:
+            n_cells = size[pair_g]
+            first = np.cumsum(n_cells) - n_cells
+            danger[np.repeat(start[pair_g] - first, n_cells) + np.arange(h)] = d
     canvas = np.concatenate([lo, wh], axis=1)
     return danger, canvas, start
 

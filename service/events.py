@@ -29,10 +29,11 @@ import io
 import json
 import math
 from collections import deque
-from collections.abc import Iterable
+from collections.abc import Callable, Iterable
 from dataclasses import dataclass, field
 from pathlib import Path
 
+import cv2
 import numpy as np
 
 from service.danger import DangerAnalyzer, FrameMeasures
@@ -47,6 +48,13 @@ def _num(x: float) -> float | None:
     """A measure for JSON: None where it is undefined (inf / nan)."""
     x = float(x)
     return x if math.isfinite(x) else None
+
+
+def _overlap_fraction(a: np.ndarray, b: np.ndarray) -> float:
+    """Area shared by convex footprints a, b (4,2) m over the smaller one's area."""
+    area, _ = cv2.intersectConvexConvex(a.astype(np.float32), b.astype(np.float32))
+    smaller = min(abs(cv2.contourArea(a.astype(np.float32))), abs(cv2.contourArea(b.astype(np.float32))))
+    return float(area) / smaller if smaller > 0 else 0.0
 
 
 def _clip01(x: float) -> float:
@@ -285,6 +293,7 @@ class _Contact:
     opposing: bool = False  # on opposite courses at first contact (head-on)
     key: tuple | None = None  # the crash incident it reports to (one per crash site)
     max_decel: float = 0.0
+    max_overlap: float = 0.0  # deepest overlap of the footprints, as a fraction of the smaller one
     slow_since: float | None = None  # since when a vehicle of the pair has lost most of its speed
     fired: bool = False
 
@@ -353,15 +362,16 @@ class EventEngine:
         pm = measures.pairs
 
         if n >= 2:
-            iu, ju = np.triu_indices(n, k=1)
-            gate = valid[iu] & valid[ju] & (np.maximum(speed[iu], speed[ju]) >= cfg.min_conflict_speed_kmh / KMH)
+            # Pair tests on the dense (N, N) tables, pairs i < j taken in row order (as triu_indices
+            # lists them): cheaper than gathering every pair's values first.
+            fast = np.maximum(speed[:, None], speed[None, :]) >= cfg.min_conflict_speed_kmh / KMH
+            gate = valid[:, None] & valid[None, :] & fast
             # conflicts by TTC / DRAC (sustained)
-            ttc, drac = pm.ttc[iu, ju], pm.drac[iu, ju]
             # DRAC is a car-following measure (the follower's braking to match the leader); between
             # vehicles on other courses it mostly measures how far a constant velocity is extrapolated.
-            following = pm.angle[iu, ju] < cfg.rear_end_max_deg
-            hit = gate & ((ttc <= cfg.ttc_s) | (following & (np.nan_to_num(drac, nan=0.0) >= cfg.drac_mps2)))
-            for i, j in zip(iu[hit].tolist(), ju[hit].tolist(), strict=True):
+            following = pm.angle < cfg.rear_end_max_deg
+            hit = gate & ((pm.ttc <= cfg.ttc_s) | (following & (np.nan_to_num(pm.drac, nan=0.0) >= cfg.drac_mps2)))
+            for i, j in zip(*(k.tolist() for k in np.nonzero(np.triu(hit, k=1))), strict=True):
                 if pm.angle[i, j] >= cfg.opposite_min_deg and not self._paths_meet(batch, i, j):
                     continue  # oncoming traffic passing in its own lane
                 key = ("conflict", *sorted((int(ids[i]), int(ids[j]))))
@@ -370,14 +380,20 @@ class EventEngine:
                     self._conflict(out, frame, t, key, m, self._mid(batch, i, j))
             # contacts (crash detection)
             mature = batch.n_obs >= cfg.contact_min_obs
-            touch = gate & mature[iu] & mature[ju] & (pm.gap[iu, ju] <= cfg.contact_gap_m)
-            for i, j in zip(iu[touch].tolist(), ju[touch].tolist(), strict=True):
+            if batch.pred_cov.shape[1]:
+                # Far away (a pixel is metres of road) or coasting, a footprint may touch another by chance.
+                mature &= np.sqrt(np.linalg.eigvalsh(batch.pred_cov[:, 0])[:, -1]) <= cfg.contact_max_pos_std_m
+            # (after the conflicts: their records may have made some gaps exact)
+            touch = gate & mature[:, None] & mature[None, :] & (pm.gap <= cfg.contact_gap_m)
+            for i, j in zip(*(k.tolist() for k in np.nonzero(np.triu(touch, k=1))), strict=True):
                 if pm.angle[i, j] >= cfg.opposite_min_deg and not self._paths_meet(batch, i, j):
                     continue  # oncoming vehicles whose outlines merged in the image as they passed
                 pair = tuple(sorted((int(ids[i]), int(ids[j]))))
                 if pair not in self._contacts:
                     self._contacts[pair] = self._new_contact(t, batch, pm, i, j)
-                self._contacts[pair].last_t = t
+                c = self._contacts[pair]
+                c.last_t = t
+                c.max_overlap = max(c.max_overlap, _overlap_fraction(batch.footprint[i], batch.footprint[j]))
         # conflicts by PET (instantaneous: the measure already spans the two passages)
         for ev in measures.pet:
             i, j = index.get(ev.first), index.get(ev.second)
@@ -463,8 +479,13 @@ class EventEngine:
         t: float,
         severity: float,
         location: tuple[float, float],
-        measures: dict[str, float | None],
+        measures: dict[str, float | None] | Callable[[], dict[str, float | None]],
     ) -> _Incident:
+        """Open or update the incident ``key``; append an Alert to ``out`` when it is to be sent.
+
+        ``measures`` may be a function that builds them: it is called only for an alert that is sent
+        (most frames of an open incident send nothing).
+        """
         cfg = self.cfg
         severity = _clip01(severity)
         inc = self._incidents.get(key)
@@ -508,7 +529,7 @@ class EventEngine:
                     vehicles=list(vehicles),
                     location_m=(float(location[0]), float(location[1])),
                     severity=inc.severity,
-                    measures=measures,
+                    measures=measures() if callable(measures) else measures,
                     update=inc.updates,
                     camera=self.camera,
                 )
@@ -589,6 +610,11 @@ class EventEngine:
                 continue
             if t - c.first_t + 1e-9 < cfg.contact_min_s or c.dv_kmh < cfg.min_impact_dv_kmh:
                 continue
+            if c.slow_since is None and t - c.last_t > cfg.impact_onset_s:
+                del self._contacts[pair]  # they touched and went on: no impact followed
+                continue
+            if c.max_overlap > cfg.max_contact_overlap:
+                continue  # one outline inside another: a blob of a bigger vehicle, not a second one hitting it
             # The impact signature: a vehicle of the pair keeps most of its speed lost.  Box noise
             # and blobs merging in the image make momentary overlaps and speed dips, not this.
             # It must also come fast: a car slowing gently into a queue behind a stopped one
@@ -647,10 +673,13 @@ class EventEngine:
             key = ("close_following", int(batch.ids[i]), int(batch.ids[j]))
             if self._timers.update(key, t) < cfg.close_following_sustain_s:
                 continue
-            m = self._pair_dict(batch, pm, i, j)
-            m["headway_s"] = float(hw)
             sev = 1.0 - hw / cfg.headway_s
-            self._emit(out, key, "close_following", key[1:], frame, t, sev, self._mid(batch, i, j), m)
+
+            def measures(i: int = i, j: int = j, hw: float = hw) -> dict[str, float | None]:
+                # (leader pairs' gaps are exact already: building these later changes nothing in pm)
+                return {**self._pair_dict(batch, pm, i, j), "headway_s": float(hw)}
+
+            self._emit(out, key, "close_following", key[1:], frame, t, sev, self._mid(batch, i, j), measures)
 
     def _crash_predicted(self, out, frame, t, batch, pm, measures: FrameMeasures, index, valid) -> None:
         cfg = self.cfg

@@ -28,7 +28,7 @@ def _cross(o: np.ndarray, a: np.ndarray, b: np.ndarray) -> np.ndarray:
 def _inside(points: np.ndarray, polys: np.ndarray) -> np.ndarray:
     """Even-odd test of points (..., P, 2) against polygons (..., 4, 2) -> (..., P)."""
     a = polys[..., None, :, :]  # (..., 1, 4, 2)
-    b = np.roll(polys, -1, axis=-2)[..., None, :, :]
+    b = polys[..., _NEXT, :][..., None, :, :]  # each corner's successor (a roll by -1)
     p = points[..., :, None, :]  # (..., P, 1, 2)
     ay, by, py = a[..., 1], b[..., 1], p[..., 1]
     straddle = (ay > py) != (by > py)
@@ -60,19 +60,20 @@ def _touching(q1: np.ndarray, q2: np.ndarray) -> np.ndarray:
     Same answer as `_edges_cross` plus the two `_inside` tests, with the orientation of
     every vertex against every edge computed once (fewer, larger array operations).
     """
-    e1 = np.roll(q1, -1, axis=1) - q1
-    e2 = np.roll(q2, -1, axis=1) - q2
+    e1 = q1[:, _NEXT] - q1  # successors by index: the same as rolling by -1, cheaper
+    e2 = q2[:, _NEXT] - q2
     r = q2[:, None, :, :] - q1[:, :, None, :]  # r[p, k, m] = q2_m - q1_k
     o1 = e1[:, :, None, 0] * r[..., 1] - e1[:, :, None, 1] * r[..., 0]  # q2_m against edge k of q1
     o2 = e2[:, None, :, 1] * r[..., 0] - e2[:, None, :, 0] * r[..., 1]  # q1_k against edge m of q2
     # edge k of q1 vs edge l of q2: q2_l, q2_l+1 on opposite sides of k and q1_k, q1_k+1 of l
-    s1 = o1 * np.roll(o1, -1, axis=2)  # (P, k, l)
-    s2 = o2 * np.roll(o2, -1, axis=1)  # (P, k, l)
+    o1n = o1[:, :, _NEXT]
+    s1 = o1 * o1n  # (P, k, l)
+    s2 = o2 * o2[:, _NEXT]  # (P, k, l)
     hit = (s1 <= 0) & (s2 <= 0)
-    flat = (o1 == 0) & (np.roll(o1, -1, axis=2) == 0)  # collinear edges: need overlapping extents
+    flat = (o1 == 0) & (o1n == 0)  # collinear edges: need overlapping extents
     if np.any(flat & hit):
-        a, b = q1[:, :, None, :], np.roll(q1, -1, axis=1)[:, :, None, :]
-        c, d = q2[:, None, :, :], np.roll(q2, -1, axis=1)[:, None, :, :]
+        a, b = q1[:, :, None, :], q1[:, _NEXT][:, :, None, :]
+        c, d = q2[:, None, :, :], q2[:, _NEXT][:, None, :, :]
         boxes = np.all((np.minimum(a, b) <= np.maximum(c, d)) & (np.minimum(c, d) <= np.maximum(a, b)), axis=-1)
         hit &= ~flat | boxes
     return np.any(hit, axis=(1, 2)) | _inside(q1[:, :1, :], q2)[:, 0] | _inside(q2[:, :1, :], q1)[:, 0]
@@ -107,7 +108,9 @@ def pair_gaps(q1: np.ndarray, q2: np.ndarray) -> np.ndarray:
         r = d - t[..., None] * ab
         return (r**2).sum(axis=-1).min(axis=(1, 2))
 
-    out = np.sqrt(np.minimum(vertex_edge2(q1, q2), vertex_edge2(q2, q1)))
+    # Both directions (q1's vertices to q2's edges and back) in one batch: the rows are independent.
+    both = vertex_edge2(np.concatenate([q1, q2]), np.concatenate([q2, q1]))
+    out = np.sqrt(np.minimum(both[: len(q1)], both[len(q1) :]))
     lo1, hi1, lo2, hi2 = q1.min(axis=1), q1.max(axis=1), q2.min(axis=1), q2.max(axis=1)
     box = np.nonzero(np.all((lo1 <= hi2) & (lo2 <= hi1), axis=1))[0]
     if len(box):

@@ -208,36 +208,83 @@ def _templates(order: int) -> tuple[np.ndarray, np.ndarray, np.ndarray, np.ndarr
 
 
 _TEMPLATES: dict[int, tuple[np.ndarray, ...]] = {}
-_MATS: dict[tuple[int, bytes, bytes], tuple[np.ndarray, np.ndarray]] = {}  # (F, Q) per distinct steps
+_MATS: dict[tuple, tuple[np.ndarray, np.ndarray]] = {}  # (F, Q) per distinct steps
 
 
-def _full_mats(dt: np.ndarray, order: int, q: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+def _unique_steps(d: np.ndarray, period: int | None = None) -> tuple[np.ndarray, np.ndarray]:
+    """``np.unique(d, return_inverse=True)`` of steps ``d`` (M,), with the frame's usual layouts first.
+
+    One step for all (a frame's update), or -- with ``period`` -- the same increasing run of
+    ``period`` steps repeated (a prediction: every vehicle seen now, at the same horizons).  Both
+    give exactly np.unique's answer without its sort, which is the cost at these sizes.
+    """
+    if d.size and np.all(d == d[0]):
+        return d[:1], np.zeros(d.size, dtype=np.intp)
+    if period is not None and period > 1 and d.size % period == 0:
+        r = d.reshape(-1, period)
+        if np.all(r == r[0]) and np.all(r[0, 1:] > r[0, :-1]):
+            return r[0].copy(), np.tile(np.arange(period, dtype=np.intp), len(r))
+    u, inv = np.unique(d, return_inverse=True)
+    return u, inv.reshape(-1)
+
+
+def _unique_mats(
+    dt: np.ndarray, order: int, q: np.ndarray, period: int | None = None, cv6: bool = False
+) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+    """F, Q (U,S,S) of the distinct steps of ``dt`` and each step's index into them (cached per steps).
+
+    ``cv6``: the CV model (order 2) embedded in the CA state, as `_cv_in_ca` gives it.
+    """
+    d = np.asarray(dt, dtype=float).reshape(-1)
+    u, inv = _unique_steps(d, period)
+    qa = np.asarray(q, dtype=float)
+    key = (order, cv6, qa.tobytes(), u.tobytes())
+    mats = _MATS.get(key)
+    if mats is None:
+        if cv6:
+            F4, Q4, _ = _unique_mats(u, 2, qa)
+            F = np.zeros((len(u), 6, 6))
+            Q = np.zeros((len(u), 6, 6))
+            F[:, :4, :4], Q[:, :4, :4] = F4, Q4
+            mats = (F, Q)
+        else:
+            eF, cF, eQ, cQ, axis = _templates(order)
+            qm = np.where(axis >= 0, qa[np.maximum(axis, 0)], 0.0) * cQ
+            uu = u[:, None, None]
+            mats = (uu**eF * cF, uu**eQ * qm)
+        if len(_MATS) >= 256:  # steps and horizons repeat frame after frame; bound the cache all the same
+            _MATS.clear()
+        _MATS[key] = mats
+    return mats[0], mats[1], inv
+
+
+def _full_mats(dt: np.ndarray, order: int, q: np.ndarray, period: int | None = None) -> tuple[np.ndarray, np.ndarray]:
     """Transition F and white-noise covariance Q (M,S,S) for steps dt (M,), state (x, y, vx, vy[, ax, ay]).
 
     Per axis, with k derivatives (0 = position): ``F[i, j] = dt^(j-i) / (j-i)!`` and
     ``Q[i, j] = q dt^(2k-1-i-j) / ((k-1-i)! (k-1-j)! (2k-1-i-j))`` -- the exact discretisation of
     white noise on the k-th derivative.  Built for the distinct steps only: in a frame nearly all
-    vehicles share the same step.
+    vehicles share the same step (``period``: see `_unique_steps`).
     """
-    d = np.asarray(dt, dtype=float).reshape(-1)
-    if d.size and np.all(d == d[0]):  # the usual frame: one step for all (np.unique's sort is the cost)
-        u, inv = d[:1], np.zeros(d.size, dtype=np.intp)
-    else:
-        u, inv = np.unique(d, return_inverse=True)
-    qa = np.asarray(q, dtype=float)
-    key = (order, qa.tobytes(), u.tobytes())
+    F, Q, inv = _unique_mats(dt, order, q, period)
+    return F[inv], Q[inv]
+
+
+def _imm_mats(dt: np.ndarray, cfg: KinematicsConfig, period: int | None = None) -> tuple[np.ndarray, np.ndarray]:
+    """F, Q (2M,S,S) of the IMM's two modes, steady CV (rows :M) then manoeuvre CA (rows M:), for steps dt (M,)."""
+    u, inv = _unique_steps(np.asarray(dt, dtype=float).reshape(-1), period)
+    quiet, jerk = cfg.imm_densities()
+    key = ("imm", quiet.tobytes(), jerk.tobytes(), u.tobytes())
     mats = _MATS.get(key)
-    if mats is None:
-        eF, cF, eQ, cQ, axis = _templates(order)
-        qm = np.where(axis >= 0, qa[np.maximum(axis, 0)], 0.0) * cQ
-        uu = u[:, None, None]
-        mats = (uu**eF * cF, uu**eQ * qm)
-        if len(_MATS) >= 256:  # steps and horizons repeat frame after frame; bound the cache all the same
+    if mats is None:  # both modes' matrices of the distinct steps, stacked
+        F0, Q0, _ = _unique_mats(u, 2, quiet, cv6=True)
+        F1, Q1, _ = _unique_mats(u, 3, jerk)
+        mats = (np.concatenate([F0, F1]), np.concatenate([Q0, Q1]))
+        if len(_MATS) >= 256:
             _MATS.clear()
         _MATS[key] = mats
-    F, Q = mats
-    inv = inv.reshape(-1)
-    return F[inv], Q[inv]
+    both = np.concatenate([inv, inv + len(u)])
+    return mats[0][both], mats[1][both]
 
 
 def _inv2(S: np.ndarray) -> np.ndarray:
@@ -255,12 +302,8 @@ def _sym(P: np.ndarray) -> np.ndarray:
 
 def _cv_in_ca(dt: np.ndarray, q: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
     """CV model embedded in the CA state: acceleration is forced to zero (its rows are zero)."""
-    F4, Q4 = _full_mats(dt, 2, q)
-    m = F4.shape[0]
-    F = np.zeros((m, 6, 6))
-    Q = np.zeros((m, 6, 6))
-    F[:, :4, :4], Q[:, :4, :4] = F4, Q4
-    return F, Q
+    F, Q, inv = _unique_mats(dt, 2, q, cv6=True)
+    return F[inv], Q[inv]
 
 
 def _model_mats(dt: np.ndarray, cfg: KinematicsConfig) -> tuple[np.ndarray, np.ndarray]:
@@ -319,6 +362,22 @@ def _smooth_noise_gains(delta_eff: np.ndarray, dt: np.ndarray) -> tuple[np.ndarr
 
 
 # ---------------------------------------------------------------------------- the estimator
+def _check_cov(cov: np.ndarray, n: int) -> np.ndarray:
+    """Measurement covariances (n,2,2), checked symmetric positive definite."""
+    R = np.asarray(cov, dtype=float)
+    ok = R.shape == (n, 2, 2) and bool(np.all(np.isfinite(R)))
+    if ok:
+        ok = bool(np.allclose(R, np.swapaxes(R, 1, 2))) and bool(
+            np.all(R[:, 0, 0] > 0) and np.all(R[:, 0, 0] * R[:, 1, 1] - R[:, 0, 1] * R[:, 1, 0] > 0)
+        )
+    if not ok:
+        raise ValueError(
+            f"RoadKinematics.update: meas_cov must be finite symmetric positive definite m² of shape ({n}, 2, 2), "
+            f"got shape {R.shape}"
+        )
+    return R.copy()
+
+
 class RoadKinematics:
     """Kinematic state of every vehicle of one camera, updated one frame at a time."""
 
@@ -362,15 +421,18 @@ class RoadKinematics:
         t: float,
         xy: np.ndarray,
         meas_std: np.ndarray | None = None,
+        meas_cov: np.ndarray | None = None,
     ) -> KinematicState:
         """Add one frame's road positions ``xy`` (N,2) m of vehicles ``ids`` (N,) seen at time ``t`` s.
 
         ``meas_std`` optionally gives each measurement's noise, (N,) along-road std or (N,2)
         along/across, in metres (e.g. larger far from the camera, where a pixel covers more
-        road); by default the configured stds apply.  Returns the states of ``ids``, same order.
+        road); by default the configured stds apply.  ``meas_cov`` (N,2,2) m² instead gives full
+        covariances, for fixes that measure one direction far better than the other (a vehicle
+        in a merged blob).  Returns the states of ``ids``, same order.
         """
         ids_a, xy_a, t = self._check_update(ids, t, xy)
-        R = self._meas_cov(meas_std, len(ids_a))
+        R = self._meas_cov(meas_std, len(ids_a)) if meas_cov is None else _check_cov(meas_cov, len(ids_a))
         self._t_now = t if self._t_now is None else max(self._t_now, t)
         self._expire(t)
         slots, new = self._slots_for(ids_a)
@@ -437,23 +499,29 @@ class RoadKinematics:
         if self.config.model == "smooth":
             return self._smooth_predict(slots, he)
         if not self._imm:
-            F, Q = _model_mats(he.reshape(-1), self.config)
+            F, Q = _full_mats(he.reshape(-1), self.config.order, self.config.process_density(), period=nh)
             return self._gauss_predict(self._x[slots], self._P[slots], F, Q, n, nh)
         # IMM: moment-matched mixture of the two modes' predictions (mode probabilities held).
-        quiet, jerk = self.config.imm_densities()
         first = self._n[slots] < 2  # one observation: the combined prior is the whole story
-        means, covs = [], []
-        for j, mats in enumerate((_cv_in_ca(he.reshape(-1), quiet), _full_mats(he.reshape(-1), 3, jerk))):
-            xj = np.where(first[:, None], self._x[slots], self._xm[slots, j])
-            Pj = np.where(first[:, None, None], self._P[slots], self._Pm[slots, j])
-            m_j, c_j = self._gauss_predict(xj, Pj, *mats, n, nh)
-            means.append(m_j)
-            covs.append(c_j)
+        # Both modes in one batch (rows :n steady, n: manoeuvre): the rows are independent.
+        F, Q = _imm_mats(he.reshape(-1), self.config, period=nh)
+        xj = np.where(first[None, :, None], self._x[slots][None], self._xm[slots].swapaxes(0, 1))
+        Pj = np.where(first[None, :, None, None], self._P[slots][None], self._Pm[slots].swapaxes(0, 1))
+        S = xj.shape[2]
+        if n > 1:
+            m_j, c_j = self._gauss_predict(xj.reshape(2 * n, S), Pj.reshape(2 * n, S, S), F, Q, 2 * n, nh)
+        else:  # one call per mode for a single vehicle (see `_imm_step`)
+            parts = [
+                self._gauss_predict(xj[j], Pj[j], F[j * nh : (j + 1) * nh], Q[j * nh : (j + 1) * nh], 1, nh)
+                for j in (0, 1)
+            ]
+            m_j, c_j = np.concatenate([m for m, _ in parts]), np.concatenate([cv for _, cv in parts])
         mu = np.where(first[:, None], np.array([1.0, 0.0]), self._mu[slots])[:, None, :, None]  # (N,1,2,1)
-        M = np.stack(means, 2)  # (N,H,2modes,2)
+        M = m_j.reshape(2, n, nh, 2).transpose(1, 2, 0, 3)  # (N,H,2modes,2)
         mean = (mu * M).sum(2)
         d = M - mean[:, :, None, :]
-        cov = (mu[..., None] * (np.stack(covs, 2) + d[..., :, None] * d[..., None, :])).sum(2)
+        C = c_j.reshape(2, n, nh, 2, 2).transpose(1, 2, 0, 3, 4)
+        cov = (mu[..., None] * (C + d[..., :, None] * d[..., None, :])).sum(2)
         return mean, _sym(cov)
 
     def _predict_full(self, slots: np.ndarray, he: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
@@ -519,7 +587,7 @@ class RoadKinematics:
                 f"RoadKinematics.update: positions must be finite metres; vehicle(s) {bad.tolist()} have NaN/inf "
                 "(a point above the horizon?)"
             )
-        if np.unique(ids_a).size != ids_a.size:
+        if len(set(ids_a.tolist())) != ids_a.size:  # (np.unique's sort costs more at these sizes)
             raise ValueError(f"RoadKinematics.update: ids must be unique within a frame, got {ids_a.tolist()}")
         t = float(t)
         if not np.isfinite(t):
@@ -682,23 +750,33 @@ class RoadKinematics:
         x0 = np.einsum("nij,nis->njs", w, xm)
         d = xm[:, :, None, :] - x0[:, None, :, :]  # (n, i, j, S)
         P0 = np.einsum("nij,nist->njst", w, Pm) + np.einsum("nijs,nijt->njst", w[..., None] * d, d)
-        quiet, jerk = c.imm_densities()
-        xs, Ps, ll, d2s = [], [], [], []
-        for j, (F, Q) in enumerate((_cv_in_ca(dt, quiet), _full_mats(dt, 3, jerk))):
-            xn, Pn, _, _, lj, d2j = _kf_step(x0[:, j], P0[:, j], F, Q, z, R, c.gate_chi2)
-            xs.append(xn)
-            Ps.append(Pn)
-            ll.append(lj)
-            d2s.append(d2j)
-        L = np.stack(ll, 1)
+        # Both modes' Kalman steps in one batch (rows :n steady, n: manoeuvre): the rows are independent.
+        # A single vehicle keeps one call per mode: numpy sums a multi-operand einsum in another order
+        # over a length-1 batch axis than over a longer one, and the numbers must not depend on that.
+        F, Q = _imm_mats(dt, c)
+        S = x0.shape[2]
+        if n > 1:
+            xn, Pn, _, _, lj, d2j = _kf_step(
+                x0.swapaxes(0, 1).reshape(2 * n, S),
+                P0.swapaxes(0, 1).reshape(2 * n, S, S),
+                F,
+                Q,
+                np.concatenate([z, z]),
+                np.concatenate([R, R]),
+                c.gate_chi2,
+            )
+        else:
+            steps = [_kf_step(x0[:, j], P0[:, j], F[j : j + 1], Q[j : j + 1], z, R, c.gate_chi2) for j in (0, 1)]
+            xn, Pn, _, _, lj, d2j = (np.concatenate(parts) for parts in zip(*steps, strict=True))
+        L = lj.reshape(2, n).T
         L = np.exp(L - L.max(axis=1, keepdims=True))
         mu_new = cbar * L
         mu_new /= mu_new.sum(axis=1, keepdims=True)
         mu_new = np.clip(mu_new, 1e-6, 1.0)  # never lose a mode entirely
         mu_new /= mu_new.sum(axis=1, keepdims=True)
-        X = np.stack(xs, 1)
-        PP = np.stack(Ps, 1)
-        jump = self._jumps(slots, np.minimum(d2s[0], d2s[1]))  # a jump only if both modes reject it
+        X = xn.reshape(2, n, S).swapaxes(0, 1)
+        PP = Pn.reshape(2, n, S, S).swapaxes(0, 1)
+        jump = self._jumps(slots, np.minimum(d2j[:n], d2j[n:]))  # a jump only if both modes reject it
         if np.any(jump):
             X[jump], PP[jump] = self._anchor(X[jump], PP[jump], z[jump, None, :], R[jump, None])
         x = np.einsum("nj,njs->ns", mu_new, X)

@@ -9,19 +9,20 @@ from dataclasses import dataclass, field
 
 import numpy as np
 
-from service.box3d import Box3D, boxes3d_from_contours
+from service.box3d import Box3D, box_road_corners_m, boxes3d_from_contours
 from service.calibration import Calibration
 from service.danger import FrameMeasures
 from service.danger_config import DangerConfig
 from service.detect.base import Detector
-from service.detect.filters import FilterConfig, filter_detections
+from service.detect.filters import FilterConfig, boxes_of, filter_detections
 from service.events import EventEngine
 from service.geometry import image_to_road, road_to_image
 from service.kinematics import KinematicsConfig, RoadKinematics, road_noise_std
+from service.merge_split import MergeConfig, box_extents, shift_fit, split_merged
 from service.safety import VehicleBatch, batch_from_state
 from service.schemas import Alert, FrameState, VehicleState
 from service.tracking import Tracker, TrackerConfig
-from service.types import Track
+from service.types import Detection, Track
 
 KMH = 3.6
 REPORTED_HORIZONS = (0.12, 0.24)  # the paper's, written into every vehicle state
@@ -54,6 +55,8 @@ class PipelineConfig:
     # ... but never for long: blobs that stay merged (two cars stopped together after a crash)
     # are measured again rather than left coasting on an old velocity.
     dims_max_rejects: int = 4
+    # Touching vehicles in one blob told apart by their tracks' predictions (merge_split.py).
+    merge: MergeConfig = field(default_factory=MergeConfig)
 
 
 @dataclass
@@ -66,6 +69,16 @@ class VehicleRecord:
     measured: bool = False  # measured this frame
     dims: list[tuple[float, float]] = field(default_factory=list)  # recent (length, width), metres
     size_rejects: int = 0  # boxes in a row refused for their size
+
+
+@dataclass
+class _Part:
+    """One vehicle's share of a merged blob: the track it was cut for and where it was fitted."""
+
+    track_id: int
+    corners: np.ndarray  # (8,3) its 3D box on the road, metres
+    cov: np.ndarray  # (2,2) covariance of the box's road position, m²
+    visible: bool  # the blob is fully visible: its sides are the vehicles'
 
 
 @dataclass
@@ -93,6 +106,7 @@ class CameraPipeline:
         self.horizons = np.asarray(self.config.horizons, dtype=np.float64)
         self._reported = [int(np.argmin(np.abs(self.horizons - h))) for h in REPORTED_HORIZONS]
         self._frame_size: tuple[int, int] | None = None
+        self._kin_t: float | None = None  # time of the last kinematics update
 
     def process(self, frame: np.ndarray, t: float, frame_idx: int) -> FrameResult:
         timing: dict[str, float] = {}
@@ -108,10 +122,12 @@ class CameraPipeline:
         self._frame_size = (w, h)
         dets = self.detector.detect(frame, t)
         dets, fully_visible = filter_detections(dets, (w, h), self.config.roi, self.config.filters)
+        dets, fully_visible, parts = self._split_merged(dets, fully_visible, t)
         lap("detect")
         tracks = self.tracker.update(dets, t)
         lap("track")
-        measured = self._measure(tracks, dets, fully_visible)
+        measured = self._measure(tracks, dets, fully_visible, set(parts))
+        measured.update(self._measure_parts(tracks, parts))
         lap("box3d")
         batch = self._kinematics(tracks, measured, t)
         lap("kinematics")
@@ -123,10 +139,104 @@ class CameraPipeline:
         return FrameResult(state, alerts, batch, tracks, self.records, measures, timing)
 
     # ------------------------------------------------------------------ stages
-    def _measure(
-        self, tracks: list[Track], dets: list, fully_visible: np.ndarray
+    def _split_merged(
+        self, dets: list[Detection], fully_visible: np.ndarray, t: float
+    ) -> tuple[list[Detection], np.ndarray, dict[int, _Part | None]]:
+        """Blobs holding several known vehicles replaced by one box per vehicle (`merge_split.py`).
+
+        Each known vehicle's last 3D box, moved to its predicted road position, gives its
+        predicted image box.  A blob that holds several is cut: every member's box is moved on
+        the road until the blob sides it owns match (`shift_fit`), and the parts are the
+        images of those boxes, so their sizes stay the vehicles' own.  Returns the detections
+        and, per part (by index), the fix `_measure_parts` hands on if the tracker agrees (None
+        for a merged blob left whole: measured by no one).
+        """
+        cfg = self.config
+        if not cfg.merge.enabled or not dets or self._kin_t is None:
+            return dets, fully_visible, {}
+        known = set(self.kinematics.ids.tolist())
+        ids = [
+            i
+            for i, rec in self.records.items()
+            if i in known and rec.box3d is not None and len(rec.dims) >= cfg.dims_history
+        ]
+        if len(ids) < 2:
+            return dets, fully_visible, {}
+        mean, pcov = self.kinematics.predict([max(t - self._kin_t, 0.0)], np.asarray(ids, dtype=np.int64))
+        centres, pcov = mean[:, 0], pcov[:, 0]
+        rel = np.stack([self._box_shape(self.records[i].box3d) for i in ids])
+        splits = split_merged(boxes_of(dets), box_extents(self.cal, rel, centres), cfg.merge)
+        if not splits:
+            return dets, fully_visible, {}
+        fits = {}
+        for s in splits:
+            m = s.members
+            blob = np.broadcast_to(np.asarray(dets[s.det].box, dtype=float), (len(m), 4))
+            xy, cov = shift_fit(self.cal, rel[m], centres[m], blob, s.owned, 2.0 * cfg.measurement_px)
+            boxes = box_extents(self.cal, rel[m], xy)
+            # A fit the prediction cannot explain (a third, unknown vehicle in the blob; a member
+            # whose box was wrong) is no fix, nor one whose sides say too little (far away, a
+            # pixel is metres of road): that vehicle coasts rather than jumps.
+            d = xy - centres[m]
+            with np.errstate(invalid="ignore"):
+                d2 = np.einsum("ka,kab,kb->k", d, np.linalg.inv(pcov[m] + cov), d)
+                best = np.sqrt(np.linalg.eigvalsh(cov)[:, 0])
+            ok = np.all(np.isfinite(boxes), axis=1) & (d2 <= cfg.merge.gate_chi2) & (best <= cfg.max_measurement_std_m)
+            if ok.sum() >= 2:
+                fits[s.det] = [
+                    (ids[j], boxes[k], rel[j] + np.append(xy[k], 0.0), cov[k])
+                    for k, j in enumerate(m.tolist())
+                    if ok[k]
+                ]
+        # A blob known to hold several vehicles but not told apart stays whole for the tracker, and
+        # unmeasured: its outline is no one vehicle's (measured, it would drag one track onto the union).
+        whole = {s.det for s in splits} - set(fits)
+        kept = [i for i in range(len(dets)) if i not in fits]
+        out = [dets[i] for i in kept]
+        vis = [bool(fully_visible[i]) for i in kept]
+        parts: dict[int, _Part | None] = {k: None for k, i in enumerate(kept) if i in whole}
+        for di, members in fits.items():
+            parent = dets[di]
+            for tid, box, corners, cov in members:
+                parts[len(out)] = _Part(tid, corners, cov, bool(fully_visible[di]))
+                out.append(Detection(box=box, score=parent.score, cls=parent.cls))
+                vis.append(bool(fully_visible[di]))
+        return out, np.asarray(vis, dtype=bool), parts
+
+    def _box_shape(self, box: Box3D) -> np.ndarray:
+        """A 3D box's corners (8,3) m about its footprint centre."""
+        corners = box_road_corners_m(self.cal, box)
+        mid = (corners.min(axis=0) + corners.max(axis=0)) / 2
+        return corners - np.array([mid[0], mid[1], 0.0])
+
+    def _measure_parts(
+        self, tracks: list[Track], parts: dict[int, _Part | None]
     ) -> dict[int, tuple[np.ndarray, np.ndarray]]:
-        """3D boxes of the tracks matched this frame to a fully visible detection -> road centres."""
+        """The fixes of merged-blob parts whose track took the part cut for it."""
+        out: dict[int, tuple[np.ndarray, np.ndarray]] = {}
+        mpu = self.cal.metres_per_unit
+        for tr in tracks:
+            part = parts.get(tr.extra.get("det_index")) if tr.time_since_update == 0 else None
+            if part is None or part.track_id != tr.id or not part.visible or tr.id not in self.records:
+                continue
+            rec = self.records[tr.id]
+            lo, hi = part.corners.min(axis=0), part.corners.max(axis=0)
+            xy = (lo[:2] + hi[:2]) / 2
+            # The box where it was fitted: drawn, and the vehicle's shape for the next frame.
+            bounds = np.array([lo[0], hi[0], lo[1], hi[1], lo[2], hi[2]]) / mpu
+            rec.box3d = Box3D(road_to_image(self.cal, part.corners), bounds, rec.box3d.residual_px)
+            rec.measured = True
+            rec.size_rejects = 0
+            out[tr.id] = (xy, part.cov)
+        return out
+
+    def _measure(
+        self, tracks: list[Track], dets: list, fully_visible: np.ndarray, parts: set[int]
+    ) -> dict[int, tuple[np.ndarray, np.ndarray]]:
+        """3D boxes of the tracks matched this frame to a fully visible detection -> road centres.
+
+        Parts of merged blobs (detection indices ``parts``) are measured by `_measure_parts`.
+        """
         todo = [
             tr
             for tr in tracks
@@ -134,6 +244,7 @@ class CameraPipeline:
             and tr.contour is not None
             and tr.extra.get("det_index") is not None
             and fully_visible[tr.extra["det_index"]]
+            and tr.extra["det_index"] not in parts
         ]
         for rec in self.records.values():
             rec.measured = False
@@ -197,8 +308,14 @@ class CameraPipeline:
         if measured:
             ids = np.fromiter(measured, dtype=np.int64, count=len(measured))
             xy = np.stack([measured[i][0] for i in ids.tolist()])
-            sd = np.stack([measured[i][1] for i in ids.tolist()])
-            self.kinematics.update(ids, t, xy, meas_std=sd)
+            # Plain fixes carry per-axis stds, merged-blob fixes full covariances; one call takes both.
+            noise = [measured[i][1] for i in ids.tolist()]
+            if all(n.shape == (2,) for n in noise):
+                self.kinematics.update(ids, t, xy, meas_std=np.stack(noise))
+            else:
+                cov = np.stack([np.diag(n**2) if n.shape == (2,) else n for n in noise])
+                self.kinematics.update(ids, t, xy, meas_cov=cov)
+            self._kin_t = t
         known = set(self.kinematics.ids.tolist())
         report = np.array([tr.id for tr in tracks if tr.id in known and tr.id in self.records], dtype=np.int64)
         cls_of = {tr.id: tr.cls for tr in tracks}

@@ -73,7 +73,7 @@ class VehicleBatch:
             setattr(self, name, arr)
         if self.cls.shape != (n,):
             raise ValueError(f"VehicleBatch.cls: expected shape ({n},), got {self.cls.shape}")
-        if len(np.unique(self.ids)) != n:
+        if len(set(self.ids.tolist())) != n:  # (np.unique's sort costs more at these sizes)
             raise ValueError("VehicleBatch.ids: ids must be unique within a frame")
         if np.any(np.diff(self.horizons) <= 0) or np.any(self.horizons <= 0):
             raise ValueError(f"VehicleBatch.horizons: expected increasing positive seconds, got {self.horizons}")
@@ -277,17 +277,22 @@ def _cross2(a: np.ndarray, b: np.ndarray) -> np.ndarray:
 
 def _ray_hits(verts: np.ndarray, w: np.ndarray, poly: np.ndarray) -> np.ndarray:
     """Earliest t >= 0 at which points ``verts + t·w`` (P, 4, 2) cross an edge of ``poly`` (P, 4, 2); inf if never."""
-    a = poly[:, None, :, :]  # (P, 1, 4 edges, 2)
-    e = np.roll(poly, -1, axis=1)[:, None, :, :] - a
-    p = verts[:, :, None, :]  # (P, 4 verts, 1, 2)
-    ww = w[:, None, None, :]
-    denom = _cross2(ww, e)  # (P, 4, 4)
-    ap = a - p
+    # On x and y components apart ([P, vertex, edge] where both appear): the same products as the
+    # 2-vectors' cross products, without slicing 4-D arrays.
+    ax, ay = poly[:, :, 0], poly[:, :, 1]  # edge starts (P, 4)
+    ex, ey = ax[:, _NEXT4] - ax, ay[:, _NEXT4] - ay  # edge vectors
+    wx, wy = w[:, 0:1], w[:, 1:2]
+    denom = (wx * ey - wy * ex)[:, None, :]  # (P, 1, 4 edges)
+    apx = ax[:, None, :] - verts[:, :, 0, None]  # (P, 4 verts, 4 edges)
+    apy = ay[:, None, :] - verts[:, :, 1, None]
     with np.errstate(divide="ignore", invalid="ignore"):
-        t = _cross2(ap, e) / denom
-        s = _cross2(ap, ww) / denom
+        t = (apx * ey[:, None, :] - apy * ex[:, None, :]) / denom
+        s = (apx * wy[:, :, None] - apy * wx[:, :, None]) / denom
     ok = (np.abs(denom) > 1e-12) & (t >= 0) & (s >= -1e-9) & (s <= 1 + 1e-9)
     return np.where(ok, t, np.inf).min(axis=(1, 2))
+
+
+_NEXT4 = [1, 2, 3, 0]  # each corner's successor: edge k runs from corner k to _NEXT4[k]
 
 
 def swept_ttc(footprints: np.ndarray, vel: np.ndarray, gap: np.ndarray, cfg: DangerConfig | None = None) -> np.ndarray:
@@ -305,43 +310,45 @@ def swept_ttc(footprints: np.ndarray, vel: np.ndarray, gap: np.ndarray, cfg: Dan
     out = np.full((n, n), np.inf)
     if n < 2:
         return out
-    i, j = np.triu_indices(n, k=1)
-    w = v[j] - v[i]  # motion of j relative to i
-    wn = np.linalg.norm(w, axis=1)
-    g = gap[i, j]
+    g = np.asarray(gap, dtype=np.float64)
+    # The pre-tests on dense (N, N) tables, [i, j] for j relative to i (the same numbers as on the
+    # list of pairs i < j, cheaper to build than gathered); only the upper triangle is used.
+    vx, vy = v[:, 0], v[:, 1]
+    wx, wy = vx[None, :] - vx[:, None], vy[None, :] - vy[:, None]  # motion of j relative to i
+    wn = np.sqrt(wx * wx + wy * wy)
     # Only pairs that could meet within the horizon need the 32 ray tests: closing fast enough, and
     # the relative path sweeping one footprint over the other.  Across the relative motion nothing
     # changes, so the footprints' extents projected on its normal must overlap (a separating axis).
     ctr = _centres(fp)
     rel = fp - ctr[:, None, :]  # corners about the centre
     rad = np.sqrt((rel**2).sum(axis=2).max(axis=1))
-    d = ctr[j] - ctr[i]
-    along = d[:, 0] * w[:, 0] + d[:, 1] * w[:, 1]
+    dx, dy = ctr[None, :, 0] - ctr[:, None, 0], ctr[None, :, 1] - ctr[:, None, 1]
+    along = dx * wx + dy * wy
     quick = (wn > cfg.min_closing_mps) & (g <= wn * cfg.ttc_horizon_s) & (g > 0)
-    quick &= (along < 0) | ((d**2).sum(axis=1) <= (rad[i] + rad[j]) ** 2)
-    cand = quick.copy()
-    if np.any(quick):
-        q = np.nonzero(quick)[0]
-        nx, ny = -w[q, 1] / wn[q], w[q, 0] / wn[q]
-        ri, rj = rel[i[q]], rel[j[q]]
+    quick &= (along < 0) | (dx**2 + dy**2 <= (rad[:, None] + rad[None, :]) ** 2)
+    qi, qj = np.nonzero(np.triu(quick, k=1))
+    if len(qi):
+        qw, qd = wn[qi, qj], np.stack([dx[qi, qj], dy[qi, qj]], axis=1)
+        nx, ny = -wy[qi, qj] / qw, wx[qi, qj] / qw
+        ri, rj = rel[qi], rel[qj]
         ext_i = np.abs(ri[:, :, 0] * nx[:, None] + ri[:, :, 1] * ny[:, None]).max(axis=1)
         ext_j = np.abs(rj[:, :, 0] * nx[:, None] + rj[:, :, 1] * ny[:, None]).max(axis=1)
-        cand[q] = np.abs(d[q, 0] * nx + d[q, 1] * ny) <= ext_i + ext_j + 1e-9
-    ttc = np.full(len(i), np.inf)
-    if np.any(cand):
-        ci, cj, cw = i[cand], j[cand], w[cand]
-        t1 = _ray_hits(fp[cj], cw, fp[ci])
-        t2 = _ray_hits(fp[ci], -cw, fp[cj])
-        tt = np.minimum(t1, t2)
-        ttc[cand] = np.where(tt <= cfg.ttc_horizon_s, tt, np.inf)
+        cand = np.abs(qd[:, 0] * nx + qd[:, 1] * ny) <= ext_i + ext_j + 1e-9
+        ci, cj = qi[cand], qj[cand]
+        if len(ci):
+            cw = np.stack([wx[ci, cj], wy[ci, cj]], axis=1)
+            # j's corners against i's edges, then i's against j's: one batch, rows independent.
+            a, b = np.concatenate([cj, ci]), np.concatenate([ci, cj])
+            t12 = _ray_hits(fp[a], np.concatenate([cw, -cw]), fp[b])
+            tt = np.minimum(t12[: len(ci)], t12[len(ci) :])
+            out[ci, cj] = out[cj, ci] = np.where(tt <= cfg.ttc_horizon_s, tt, np.inf)
     # In contact already: collision course only if the centres still approach.
-    touch = g <= 0
-    if np.any(touch):
-        rel = d[touch]
-        approach = np.einsum("pk,pk->p", rel, w[touch]) < -cfg.min_closing_mps * np.linalg.norm(rel, axis=1)
-        ttc[touch] = np.where(approach, 0.0, np.inf)
-    out[i, j] = ttc
-    out[j, i] = ttc
+    ti, tj = np.nonzero(np.triu(g <= 0, k=1))
+    if len(ti):
+        rel = np.stack([dx[ti, tj], dy[ti, tj]], axis=1)
+        w = np.stack([wx[ti, tj], wy[ti, tj]], axis=1)
+        approach = np.einsum("pk,pk->p", rel, w) < -cfg.min_closing_mps * np.linalg.norm(rel, axis=1)
+        out[ti, tj] = out[tj, ti] = np.where(approach, 0.0, np.inf)
     return out
 
 
@@ -448,13 +455,6 @@ def pair_measures(batch: VehicleBatch, cfg: DangerConfig | None = None, gaps: np
     # TTC needs the gap only to skip pairs that cannot meet within its horizon or touch already: a
     # lower bound skips fewer, and the exact contact time of those is beyond the horizon anyway.
     ttc = swept_ttc(batch.footprint, batch.vel, gap, cfg)
-    if exact is not None:
-        course = np.isfinite(ttc) & ~exact
-        # DRAC and the conflict records need these exactly
-        _set_exact_gaps(gap, exact, batch.footprint, *np.nonzero(np.triu(course, k=1)))
-    with np.errstate(divide="ignore", invalid="ignore"):
-        # DRAC = v_c² / (2 gap) with v_c = gap / TTC the mean closing speed until contact.
-        drac = np.where(np.isfinite(ttc) & (ttc > 0), gap / (2.0 * ttc**2), np.nan)
     px, py, vx, vy = batch.pos[:, 0], batch.pos[:, 1], batch.vel[:, 0], batch.vel[:, 1]
     dpx, dpy = px[None, :] - px[:, None], py[None, :] - py[:, None]  # [i, j] = j - i
     dvx, dvy = vx[None, :] - vx[:, None], vy[None, :] - vy[:, None]
@@ -465,10 +465,15 @@ def pair_measures(batch: VehicleBatch, cfg: DangerConfig | None = None, gaps: np
     angle = np.degrees(np.arccos(np.clip(head @ head.T, -1.0, 1.0)))
     hw, leader = time_headway(batch, head, cfg)
     if exact is not None:
-        # each vehicle and its leader (close following reports their gap every frame): exact too
+        # DRAC and the conflict records need the pairs on a collision course exactly, and close
+        # following reports each vehicle's gap to its leader every frame: both sets in one batch.
+        ci, cj = np.nonzero(np.triu(np.isfinite(ttc) & ~exact, k=1))
         f = np.nonzero(leader >= 0)[0]
-        f = f[~exact[f, leader[f]]]
-        _set_exact_gaps(gap, exact, batch.footprint, f, leader[f])
+        f = f[~(exact[f, leader[f]] | np.isfinite(ttc[f, leader[f]]))]  # not exact yet, nor in the first set
+        _set_exact_gaps(gap, exact, batch.footprint, np.concatenate([ci, f]), np.concatenate([cj, leader[f]]))
+    with np.errstate(divide="ignore", invalid="ignore"):
+        # DRAC = v_c² / (2 gap) with v_c = gap / TTC the mean closing speed until contact.
+        drac = np.where(np.isfinite(ttc) & (ttc > 0), gap / (2.0 * ttc**2), np.nan)
     return PairMeasures(
         gap=gap,
         ttc=ttc,
@@ -528,14 +533,18 @@ def inside_convex(fp: np.ndarray, x: np.ndarray, y: np.ndarray) -> np.ndarray:
     area2 = _cross2(fp[:, 1] - fp[:, 0], fp[:, 2] - fp[:, 0]) + _cross2(fp[:, 2] - fp[:, 0], fp[:, 3] - fp[:, 0])
     sgn = np.where(area2 >= 0, 1.0, -1.0)
     extra = (1,) * (x.ndim - 1)
+    # Edge k: (e_x (y - a_y) - e_y (x - a_x)) sgn >= 0.  The winding sign is exact to move into
+    # both products, and for finite numbers u - v >= 0 exactly when u >= v, so each edge costs one
+    # full-size comparison of two products taken on the (broadcast) small axes.
+    a = fp.transpose(1, 2, 0).reshape(4, 2, -1, *extra)  # (4 corners, x/y, N, 1...)
+    e = (fp[:, [1, 2, 3, 0]] - fp).transpose(1, 2, 0).reshape(4, 2, -1, *extra) * sgn.reshape(-1, *extra)
     ok = None
     for k in range(4):
-        a = fp[:, k]
-        b = fp[:, (k + 1) % 4]
-        ax, ay = a[:, 0].reshape(-1, *extra), a[:, 1].reshape(-1, *extra)
-        ex, ey = (b[:, 0] - a[:, 0]).reshape(-1, *extra), (b[:, 1] - a[:, 1]).reshape(-1, *extra)
-        c = (ex * (y - ay) - ey * (x - ax)) * sgn.reshape(-1, *extra) >= 0
-        ok = c if ok is None else ok & c
+        c = np.greater_equal(e[k, 0] * (y - a[k, 1]), e[k, 1] * (x - a[k, 0]))
+        if ok is None:
+            ok = c
+        else:
+            ok &= c
     return ok
 
 
@@ -615,7 +624,7 @@ class PetTracker:
         ok = (prev_id >= 0) & (prev_id != vid) & (dt > 0) & (dt <= cfg.pet_window_s)
         self._t[r, c] = t
         self._id[r, c] = vid
-        self._h[r, c] = head[owner]
+        self._h[r, c] = head[owner].astype(np.float32)  # cast first: a casting scatter is the slow one
         if not np.any(ok):
             return []
         pid, sid, dt, o = prev_id[ok], vid[ok], dt[ok], owner[ok]

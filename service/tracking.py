@@ -324,6 +324,7 @@ class Tracker:
         if pairs:
             ti_a = np.array([ti for ti, _ in pairs], dtype=np.int64)
             self._correct_all(ti_a, boxes[[di for _, di in pairs]], X, P)
+        self._store(X, P)  # every filter's predicted, or corrected, state: one pass over the tracks
         for ti, di in pairs:
             s = self._tracks[ti]
             self._matched(s, detections[di])
@@ -426,7 +427,7 @@ class Tracker:
 
         The same maths as filterpy's ``predict(F, Q)`` per track (x = F x, P = F P Fᵀ + Q, with Q
         scaled by the box height), as batched matrix products: the per-track calls were the
-        tracker's main cost.  Each filter's ``x`` and ``P`` are then rows of the stacks.
+        tracker's main cost.  `_store` then hands each filter its rows, once the matched ones are corrected.
         """
         if not self._tracks:
             return np.zeros((0, 8)), np.zeros((0, 8, 8))
@@ -439,11 +440,10 @@ class Tracker:
         scale = np.maximum(X[:, 3], 1.0) ** 2 * steps  # noise proportional to the box height
         X = X @ F.T
         P = F @ P @ F.T + self._Q_unit * scale[:, None, None]
-        self._store(range(len(self._tracks)), X, P)
         return X, P
 
     def _correct_all(self, ti: np.ndarray, boxes: np.ndarray, X: np.ndarray, P: np.ndarray) -> None:
-        """``KalmanFilter.update`` of tracks ``ti`` with boxes (K,4), batched; updates ``X``, ``P`` rows too.
+        """``KalmanFilter.update`` of tracks ``ti`` with boxes (K,4), batched, on the rows of ``X``, ``P``.
 
         filterpy's update with H = [I 0]: S = H P Hᵀ + R, K = P Hᵀ S⁻¹, x += K (z - H x) and the
         Joseph form P = (I - K H) P (I - K H)ᵀ + K R Kᵀ.
@@ -466,12 +466,12 @@ class Tracker:
         I_KH[:, :, :4] -= K
         Pk = I_KH @ Pk @ np.swapaxes(I_KH, 1, 2) + K @ R @ np.swapaxes(K, 1, 2)
         X[ti], P[ti] = x, Pk
-        self._store(ti.tolist(), X, P)
 
-    def _store(self, rows, X: np.ndarray, P: np.ndarray) -> None:
-        for i in rows:
-            kf = self._tracks[i].kf
-            kf.x, kf.P = X[i], P[i]
+    def _store(self, X: np.ndarray, P: np.ndarray) -> None:
+        """Hand each track's filter its row of the stacked states (T,8), (T,8,8)."""
+        for s, x, p in zip(self._tracks, X, P, strict=True):
+            kf = s.kf
+            kf.x, kf.P = x, p
 
     def _matched(self, s: _TrackState, det: Detection) -> None:
         s.hits += 1
@@ -510,7 +510,7 @@ class Tracker:
         return Track(
             id=s.id,
             box=s.box() if box is None else box,
-            cls=s.cls_votes.most_common(1)[0][0],
+            cls=max(s.cls_votes, key=s.cls_votes.__getitem__),  # most_common(1)'s answer, ties included
             score=s.score,
             contour=s.contour,
             hits=s.hits,

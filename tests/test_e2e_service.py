@@ -267,8 +267,8 @@ def test_a_calibration_uploaded_while_the_worker_runs_changes_the_reported_speed
     at the same moment of the looping video: with the scale doubled, the reported speeds double."""
     api, n = e2e_api.api, scene["n_frames"]
     cal2 = dict(scene["calibration"], scale=2 * scene["calibration"]["scale"])
-    before: dict[int, float] = {}
-    after: dict[int, float] = {}
+    before: dict[tuple[int, int], float] = {}
+    after: dict[tuple[int, int], float] = {}
     put_at: float | None = None
 
     def ratios() -> list[float]:
@@ -289,9 +289,11 @@ def test_a_calibration_uploaded_while_the_worker_runs_changes_the_reported_speed
                 assert r.status_code == 200, r.text
                 assert r.json()["calibration"]["scale"] == pytest.approx(cal2["scale"])
                 put_at = time.time()
-            if len(st["vehicles"]) != 1:  # one vehicle: no ambiguity which is which across loops
+            if not st["vehicles"]:
                 continue
-            speed, f = st["vehicles"][0]["speed_kmh"], st["frame"] % n
+            # The same moment of two loops, with as many vehicles: their summed speeds compare, whichever
+            # track ids they got this time round.
+            speed, f = sum(v["speed_kmh"] for v in st["vehicles"]), (st["frame"] % n, len(st["vehicles"]))
             if put_at is None or st["captured_at"] < put_at - 0.2:
                 before[f] = speed
             elif st["captured_at"] > put_at + 1.0:  # the worker polls the version a few times a second

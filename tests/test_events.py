@@ -491,12 +491,13 @@ def test_vehicles_that_keep_their_speed_difference_did_not_collide():
     alerts, _ = run(oncoming_overlap, 5.0)
     assert not of(alerts, "crash_detected")
 
-    # the same contact followed by both stopping is a crash (head-on)
+    # oncoming cars meeting in one lane and both stopping where they touch: a crash (head-on)
     def head_on(t: float) -> list[tuple[float, ...]]:
-        rows = oncoming_overlap(t)
-        if t >= 1.1:
-            rows[0] = (1, -20.0 + 25.0 * 1.1, 0.0, 0.0, 0.0, 0.0, 0.0)
-        return rows
+        t_hit = (40.0 - L) / 50.0
+        if t < t_hit:
+            return [(1, -20.0 + 25.0 * t, 0.0, 25.0, 0.0, 0.0, 0.0), (2, 20.0 - 25.0 * t, 0.0, -25.0, 0.0, 0.0, 0.0)]
+        v = max(0.0, 25.0 - 50.0 * (t - t_hit))  # crumpling to a stop, bumpers together
+        return [(1, -L / 2, 0.0, v, 0.0, 0.0, 0.0), (2, L / 2, 0.0, -v, 0.0, 0.0, 0.0)]
 
     alerts, _ = run(head_on, 5.0)
     assert len(of(alerts, "crash_detected")) == 1
@@ -531,3 +532,70 @@ def test_a_contact_too_close_to_warn_of_is_left_to_crash_detected():
     assert not of(alerts, "crash_predicted")
     assert len(of(alerts, "crash_detected")) == 1
     assert cfg.predict_min_lead_s > 0.0
+
+
+def test_braking_seconds_after_brushing_past_an_outline_is_no_crash():
+    """Car 1 (25 m/s) overlaps a slow phantom (2) for a moment, as a far blob's oversized footprint can; the
+    phantom's track then ends, and 1.6 s after the last touch car 1 brakes hard (9 m/s²) for a queue.  The
+    speed loss is steep enough for an impact, but an impact slows a car at once: it has to begin within
+    ``impact_onset_s`` of the last touch."""
+
+    def scene(t: float) -> list[tuple[float, ...]]:
+        t_brake = 2.3
+        tb = max(0.0, t - t_brake)
+        x1 = 25.0 * min(t, t_brake) + 25.0 * min(tb, 25.0 / 9.0) - 4.5 * min(tb, 25.0 / 9.0) ** 2
+        v1 = max(0.0, 25.0 - 9.0 * tb)
+        rows = [(1, x1, 0.0, v1, 0.0, -9.0 if 0 < v1 < 25.0 else 0.0, 0.0)]
+        if t < 0.8:  # the phantom: touches car 1 from t = 0.33 s to 0.72 s, then its track ends
+            rows.append((2, 12.0 + 2.0 * t, 0.0, 2.0, 0.0, 0.0, 0.0))
+        return rows
+
+    cfg = DangerConfig()
+    alerts, _ = run(scene, 7.0, cfg)
+    assert not of(alerts, "crash_detected")
+    # Without the onset limit this braking would pass for the impact.
+    # (the phantom drives right through car 1's outline, so the overlap check is off here too)
+    alerts, _ = run(scene, 7.0, cfg.model_copy(update={"impact_onset_s": 100.0, "max_contact_overlap": 1.0}))
+    assert len(of(alerts, "crash_detected")) == 1
+
+
+def test_an_outline_inside_another_is_no_crash():
+    """A small blob inside a standing bus's outline (2, 12 m long) creeps at 1 m/s; its track re-anchors on
+    another part of the bus, its filtered speed leaps to 14 m/s, and it 'stops' again: by the numbers an
+    impact.  But colliding bodies do not interpenetrate; with the overlap check off, the same is a crash."""
+
+    def scene(t: float) -> list[tuple[float, ...]]:
+        if t < 2.0:
+            row = (1, 5.0 + 1.0 * t, 0.0, 1.0, 0.0, 0.0, 0.0)
+        elif t < 2.2:
+            row = (1, 7.0 + 14.0 * (t - 2.0), 0.0, 14.0, 0.0, 0.0, 0.0)
+        else:
+            row = (1, 9.8, 0.0, 0.0, 0.0, 0.0, 0.0)
+        return [row, (2, 10.0, 0.0, 0.0, 0.0, 0.0, 0.0)]
+
+    def batch(t: float, k: int) -> VehicleBatch:
+        b = make_batch(scene(t), n_obs=k + 1)
+        b.footprint[1] = box_footprint(np.array([10.0, 0.0]), 12.0, 2.5, 0.0).reshape(4, 2)  # the bus
+        return b
+
+    for overlap, crashes in ((DangerConfig().max_contact_overlap, 0), (1.0, 1)):
+        engine = EventEngine(DangerConfig(max_contact_overlap=overlap), camera="cam1")
+        alerts: list[Alert] = []
+        for k in range(int(round(5.0 / DT)) + 1):
+            alerts += engine.step(k, k * DT, batch(k * DT, k))
+        assert len(of(alerts, "crash_detected")) == crashes, overlap
+
+
+def test_a_contact_between_vaguely_placed_vehicles_is_no_crash():
+    """The rear-end crash again, but both positions known only to 2 m (far away, or coasting): footprints
+    that touch at that precision touch by chance."""
+    cfg = DangerConfig()
+    for std, crashes in ((2.0, 0), (0.2, 1)):
+        engine = EventEngine(cfg, camera="cam1")
+        alerts: list[Alert] = []
+        for k in range(int(round(6.0 / DT)) + 1):
+            b = make_batch(rear_end(k * DT), n_obs=k + 1)
+            b.pred_cov[:] = np.eye(2) * std**2
+            alerts += engine.step(k, k * DT, b)
+        assert len(of(alerts, "crash_detected")) == crashes, std
+    assert 0.2 < cfg.contact_max_pos_std_m < 2.0

@@ -25,6 +25,10 @@ class Detector(Protocol):
     do no harm).  Every returned `Detection` is in full-resolution pixels: `box` (x1, y1, x2, y2),
     `score` in [0, 1], `cls` one of car/bus/truck/motorcycle and `contour` (K, 2) float, the vehicle's
     outline (mask contour, or the four box corners for detect-only models).
+
+    A detector may also offer ``prepare(frame)``: the per-frame work that needs none of its state (e.g.
+    downscaling), which a caller may run ahead, in another thread, and pass back as
+    ``detect(frame, t, prepared=...)``; the detections are the same as ``detect(frame, t)``'s.
     """
 
     def detect(self, frame: np.ndarray, t: float) -> list[Detection]: ...

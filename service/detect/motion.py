@@ -56,6 +56,61 @@ def _shrink(frame: np.ndarray, ww: int, wh: int) -> np.ndarray:
     return img
 
 
+def _kth_u8(stack: np.ndarray, k: int) -> np.ndarray:
+    """The k-th smallest (0-based) of a uint8 stack (n, ...) along its first axis.
+
+    Bit by bit from the top, the largest value with at most k samples below it: eight counting passes
+    over the stack, several times faster than np.median's partition along a strided axis.
+    """
+    v = np.zeros(stack.shape[1:], np.uint8)
+    count = np.empty(stack.shape[1:], np.uint8 if len(stack) < 256 else np.uint32)
+    below = np.empty(stack.shape[1:], bool)
+    for bit in (128, 64, 32, 16, 8, 4, 2, 1):
+        cand = v | np.uint8(bit)
+        count.fill(0)
+        for sample in stack:
+            np.less(sample, cand, out=below)
+            count += below
+        np.copyto(v, cand, where=count <= k)
+    return v
+
+
+def _median_u8(stack: np.ndarray) -> np.ndarray:
+    """``np.median(stack, axis=0).astype(np.uint8)`` of a uint8 stack, exactly (the mean of the two middle
+    values, truncated, for an even count)."""
+    n = len(stack)
+    if n % 2:
+        return _kth_u8(stack, n // 2)
+    lo, hi = _kth_u8(stack, n // 2 - 1), _kth_u8(stack, n // 2)
+    return ((lo.astype(np.uint16) + hi) // 2).astype(np.uint8)
+
+
+def _channel_sum(pixels: np.ndarray) -> np.ndarray:
+    """B + G + R + 3 of uint8 pixels (..., 3) as float32, the terms of the shadow ratio (exact: small integers)."""
+    p = pixels.astype(np.float32)
+    return p[..., 0] + p[..., 1] + p[..., 2] + 3.0
+
+
+def _join_bodies(fg: np.ndarray, bx: np.ndarray, by: np.ndarray) -> None:
+    """Body candidates (bx, by) 8-connected, through foreground and each other, to true foreground (255)
+    become foreground in `fg` (in place).
+
+    Components are labelled in the candidates' bounding box only, with one pixel of margin: a path from a
+    candidate that leaves the box crosses the margin, which holds no candidate, so it leaves through true
+    foreground, and the candidate's component inside the box holds foreground already.
+    """
+    ox, oy = max(int(bx.min()) - 1, 0), max(int(by.min()) - 1, 0)
+    crop = fg[oy : int(by.max()) + 2, ox : int(bx.max()) + 2]  # a view: written back below
+    grown = cv2.compare(crop, 255, cv2.CMP_EQ)
+    lx, ly = bx - ox, by - oy
+    grown[ly, lx] = 128
+    n, labels = cv2.connectedComponents(grown, connectivity=8)
+    has_fg = np.zeros(n, bool)
+    has_fg[labels[grown == 255]] = True
+    take = has_fg[labels[ly, lx]]
+    crop[ly[take], lx[take]] = 255
+
+
 def _extent(d: Detection) -> float:
     w, h = d.box[2] - d.box[0] + 1.0, d.box[3] - d.box[1] + 1.0
     return float(cv2.contourArea(d.contour.astype(np.float32))) / (w * h)
@@ -149,6 +204,7 @@ class MotionDetector:
         self._frame_shape: tuple[int, int] | None = None
         self._bg: np.ndarray | None = None
         self._bg_age = 0
+        self._bg_grid: tuple[np.ndarray, int, np.ndarray] | None = None
         self.last_mask: np.ndarray | None = None  # the cleaned work-resolution mask, for debugging/annotation
 
     # -- per-frame -------------------------------------------------------------------------------------
@@ -170,7 +226,7 @@ class MotionDetector:
         if self._samples:
             pick = np.linspace(0, len(self._samples) - 1, min(len(self._samples), self.max_seed_frames)).round()
             stack = np.stack([self._samples[int(i)] for i in pick])
-            seed = np.median(stack, axis=0).astype(np.uint8) if len(stack) > 2 else stack[-1]
+            seed = _median_u8(stack) if len(stack) > 2 else stack[-1]
             self._set_noise(stack)
             if self.algorithm == "mog2":
                 self._sub.apply(seed, learningRate=1.0)
@@ -209,7 +265,22 @@ class MotionDetector:
         absorb = min(self.absorb_s, SETTLE_ABSORB_S) if settling else self.absorb_s
         return 1.0 - 0.9 ** (dt / absorb)
 
-    def detect(self, frame: np.ndarray, t: float) -> list[Detection]:
+    def _work_size(self, W: int, H: int) -> tuple[int, int]:
+        ww = min(self.work_width, W)
+        return ww, max(8, int(round(H * ww / W)))
+
+    def prepare(self, frame: np.ndarray) -> np.ndarray:
+        """The frame at work resolution, for `detect(frame, t, prepared=...)`.
+
+        Downscaling is the one per-frame step that needs no model state, so a caller may run it ahead, in
+        another thread (OpenCV releases the GIL), while the model works on the previous frame.
+        """
+        frame = check_frame(frame)
+        ww, wh = self._work_size(frame.shape[1], frame.shape[0])
+        return _shrink(frame, ww, wh)
+
+    def detect(self, frame: np.ndarray, t: float, prepared: np.ndarray | None = None) -> list[Detection]:
+        """Vehicles in `frame` at time `t`; `prepared` is `prepare(frame)` when the caller computed it already."""
         frame = check_frame(frame)
         H, W = frame.shape[:2]
         if self._frame_shape is None:
@@ -218,10 +289,17 @@ class MotionDetector:
             raise DetectorError(
                 f"frame size changed from {self._frame_shape[1]}x{self._frame_shape[0]} to {W}x{H}; call reset()"
             )
-        ww = min(self.work_width, W)
-        wh = max(8, int(round(H * ww / W)))
+        ww, wh = self._work_size(W, H)
         sx, sy = W / ww, H / wh
-        small = _shrink(frame, ww, wh)
+        if prepared is None:
+            small = _shrink(frame, ww, wh)
+        elif prepared.shape != (wh, ww, 3) or prepared.dtype != np.uint8:
+            raise DetectorError(
+                f"prepared frame must be the {ww}x{wh} BGR uint8 image prepare() returns, "
+                f"got shape {prepared.shape} dtype {prepared.dtype}"
+            )
+        else:
+            small = prepared
         rate = self._learning_rate(float(t))
         if self._seed(small, float(t)):
             return []
@@ -274,7 +352,12 @@ class MotionDetector:
             pts = pts[:: len(pts) // SHADOW_SAMPLES]
         xs, ys = pts[:, 0], pts[:, 1]
         bg = self._background()
-        ratio = (small[ys, xs].sum(axis=1, dtype=np.float32) + 3.0) / (bg[ys, xs].sum(axis=1, dtype=np.float32) + 3.0)
+        # Flat indices and plain channel sums: fancy (y, x) indexing and numpy's reduction over a
+        # 3-long last axis cost several times more; the float32 sums of integers are exact either way.
+        flat = ys * fg.shape[1] + xs
+        ratio = _channel_sum(np.take(small.reshape(-1, 3), flat, axis=0)) / _channel_sum(
+            np.take(bg.reshape(-1, 3), flat, axis=0)
+        )
         self.shadows.update(ratio, t)
         band = self.shadows.band
         if band is None:
@@ -283,27 +366,28 @@ class MotionDetector:
         if shadow.any():
             # The penumbra (and the anti-aliased rim) lies between the shadow and the lit road: lighter than
             # the shadow, next to it.  Without this rule it stays glued to the vehicle as a one-pixel halo.
-            core = np.zeros(fg.shape, np.uint8)
-            core[ys[shadow], xs[shadow]] = 1
-            near = cv2.dilate(core, np.ones((3, 3), np.uint8))[ys, xs].astype(bool)
+            # (Drawn in the candidates' bounding box plus the one pixel the dilation reaches, not the frame.)
+            x0, y0 = max(int(xs.min()) - 1, 0), max(int(ys.min()) - 1, 0)
+            cx, cy = xs - x0, ys - y0
+            core = np.zeros((int(cy.max()) + 2, int(cx.max()) + 2), np.uint8)
+            core[cy[shadow], cx[shadow]] = 1
+            near = cv2.dilate(core, np.ones((3, 3), np.uint8))[cy, cx].astype(bool)
             shadow |= near & (ratio >= band.lo)
         # A global lighting change (exposure, a cloud) makes the whole road a shade darker: candidates at the
         # frame's overall ratio are that, not bodies.  And a body is part of a vehicle: only candidates
         # connected to true foreground are taken in.
         step = max(1, int(math.sqrt(small.shape[0] * small.shape[1] / 2000)))
-        g_num = small[::step, ::step].sum(axis=2, dtype=np.float32) + 3.0
-        g_den = bg[::step, ::step].sum(axis=2, dtype=np.float32) + 3.0
-        overall = float(np.median(g_num / g_den))
+        overall = float(np.median(_channel_sum(small[::step, ::step]) / self._background_grid(bg, step)))
         body = ~shadow & (np.abs(ratio / overall - 1.0) > LIGHTING_TOLERANCE)
         if not body.any():
             return
-        grown = cv2.compare(fg, 255, cv2.CMP_EQ)
-        grown[ys[body], xs[body]] = 128
-        n, labels = cv2.connectedComponents(grown, connectivity=8)
-        has_fg = np.zeros(n, bool)
-        has_fg[labels[grown == 255]] = True
-        body &= has_fg[labels[ys, xs]]
-        fg[ys[body], xs[body]] = 255
+        _join_bodies(fg, xs[body], ys[body])
+
+    def _background_grid(self, bg: np.ndarray, step: int) -> np.ndarray:
+        """`_channel_sum` of every `step`-th background pixel, kept until the background image changes."""
+        if self._bg_grid is None or self._bg_grid[0] is not bg or self._bg_grid[1] != step:
+            self._bg_grid = (bg, step, _channel_sum(bg[::step, ::step]))
+        return self._bg_grid[2]
 
     def _clean(self, mask: np.ndarray, ww: int) -> np.ndarray:
         k_open = self.open_px

@@ -25,6 +25,15 @@ BINS = 100  # ratio resolution 0.01
 MAX_SHADOW_RATIO = 0.85
 
 
+def _median(values: list[float]) -> float:
+    """np.median of a short list (0.0 for none): the middle value, or the mean of the two middle ones."""
+    if not values:
+        return 0.0
+    v = sorted(values)
+    k = len(v) // 2
+    return v[k] if len(v) % 2 else (v[k - 1] + v[k]) / 2.0
+
+
 @dataclass
 class ShadowBand:
     lo: float
@@ -65,12 +74,15 @@ class ShadowModel:
         self.band = self._band() if self.ready else None
 
     def _band(self) -> ShadowBand | None:
-        h = self.hist
+        # Runs every frame on 100 bins: plain Python floats (the same doubles) cost a fraction of numpy's
+        # per-call overhead on scalars and tiny arrays.
+        h = self.hist.tolist()
         lo_bin = max(int(self.min_ratio * BINS), 0)
         hi_bin = int(MAX_SHADOW_RATIO * BINS)
         if hi_bin <= lo_bin:
             return None
-        p = lo_bin + int(np.argmax(h[lo_bin:hi_bin]))
+        seg = h[lo_bin:hi_bin]
+        p = lo_bin + seg.index(max(seg))  # the first maximum, as argmax
         top = h[p]
         if top <= 0:
             return None
@@ -80,8 +92,7 @@ class ShadowModel:
         while b + 1 < BINS and h[b + 1] >= 0.3 * top and b - p < 4:
             b += 1
         # The histogram around the peak (outside it): a broad spread of bodies, or nothing.
-        around = np.concatenate([h[max(a - 12, 0) : a], h[b + 1 : b + 13]])
-        floor = float(np.median(around)) if around.size else 0.0
+        floor = _median(h[max(a - 12, 0) : a] + h[b + 1 : b + 13])
         sharp = top / max(floor, 1e-9 * top, 1e-12)
         if sharp < self.min_sharpness:
             return None

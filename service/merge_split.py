@@ -1,0 +1,207 @@
+"""Vehicles that touch in the image: one motion blob, several tracks.
+
+Background subtraction cannot see where one vehicle ends and the next begins when their
+silhouettes touch (a queue, a follower closing in, the moment of a crash).  Without help the
+tracker gives the blob to one track and lets the others coast and die, and the surviving
+track's box jumps to the union.  But the tracks know what is inside: each vehicle's last 3D
+box, moved to its predicted road position, predicts its image box.  The blob's box is the union
+of its members' boxes, so each of its sides is the side of one member, the one whose predicted
+side is outermost (`side_owners`, which refuses sides that two members reach alike).  Each
+member's 3D box is then moved on the road until the sides it owns match (`shift_fit`): a fix
+with a covariance that says which direction those sides measure.  The parts given to the
+tracker are the images of the fitted boxes, so every vehicle keeps its track, its size and a
+measured position through the merge.
+
+(Measuring the members from the bounds of a 3D box fitted to the whole blob was tried first:
+a box fitted to two vehicles' union is not the union of their boxes, and positions jumped.)
+
+Image extents are ``(x1, y1, x2, y2)``.
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass
+
+import numpy as np
+
+from service.calibration import Calibration
+from service.geometry import road_to_image
+
+__all__ = ["MergeConfig", "MergeSplit", "box_extents", "shift_fit", "side_owners", "side_tolerance", "split_merged"]
+
+
+@dataclass
+class MergeConfig:
+    """When a blob counts as several tracked vehicles, and how sure its sides must be."""
+
+    enabled: bool = True
+    # A track is inside a blob when this fraction of its predicted box lies in the blob's box.
+    min_cover: float = 0.6
+    # A blob side is a member's when the member's predicted side is within this fraction of the
+    # member's size (or `side_tol_px`, whichever is larger) of it.
+    side_tol: float = 0.35
+    side_tol_px: float = 3.0
+    # ... and only when the next member's side is at least this fraction of the owner's size (or
+    # `side_margin_px`) further inside: where two members reach about as far,
+    # either could make the blob's side, and giving it to the wrong one drags that one along
+    # (a stopped car "moving" with the car that passes it).
+    side_margin: float = 0.2
+    side_margin_px: float = 4.0
+    # Members whose predicted boxes overlap more than this are not told apart.
+    max_mutual_iou: float = 0.6
+    # A member's fit farther from its prediction than this (squared Mahalanobis, 2 dof; 99 %) is refused.
+    gate_chi2: float = 9.21
+
+    def __post_init__(self) -> None:
+        if not 0.0 < self.min_cover <= 1.0:
+            raise ValueError(f"MergeConfig: min_cover must be in (0, 1], got {self.min_cover}")
+        if not 0.0 <= self.side_tol <= 1.0 or self.side_tol_px < 0:
+            raise ValueError("MergeConfig: side_tol must be in [0, 1] and side_tol_px >= 0")
+        if not 0.0 <= self.side_margin <= 1.0 or self.side_margin_px < 0:
+            raise ValueError("MergeConfig: side_margin must be in [0, 1] and side_margin_px >= 0")
+        if not self.gate_chi2 > 0:
+            raise ValueError(f"MergeConfig: gate_chi2 must be > 0, got {self.gate_chi2}")
+        if not 0.0 < self.max_mutual_iou <= 1.0:
+            raise ValueError(f"MergeConfig: max_mutual_iou must be in (0, 1], got {self.max_mutual_iou}")
+
+
+@dataclass
+class MergeSplit:
+    """One blob (detection ``det``) told apart into members (indices into the predicted boxes)."""
+
+    det: int
+    members: np.ndarray  # (K,) int
+    owned: np.ndarray  # (K,4) bool, which of the blob's sides are the member's
+
+
+def side_owners(outer: np.ndarray, inner: np.ndarray, tol: np.ndarray, margin: np.ndarray | float = 0.0) -> np.ndarray:
+    """For each side of ``outer`` (4,), the index of the ``inner`` extent (K,4) that makes it, or -1.
+
+    The owner of a low side is the member reaching lowest, of a high side the one reaching
+    highest; it owns the side only when it reaches within ``tol`` (K,4) of it (otherwise
+    something else, unknown, makes that side of the blob) and every other member stays at
+    least ``margin`` (K,4, the owner's) further inside (otherwise it is not clear whose it is).
+    """
+    outer = np.asarray(outer, dtype=float)
+    inner = np.asarray(inner, dtype=float).reshape(-1, 4)
+    k = inner.shape[0]
+    if k == 0:
+        return np.full(4, -1)
+    gap = np.concatenate([inner[:, :2] - outer[None, :2], outer[None, 2:] - inner[:, 2:]], axis=1)  # (K,4)
+    owner = np.argmin(gap, axis=0)
+    sides = np.arange(4)
+    best = gap[owner, sides]
+    ok = best <= np.broadcast_to(np.asarray(tol, dtype=float), (k, 4))[owner, sides]
+    if k > 1:
+        second = np.partition(gap, 1, axis=0)[1]
+        ok &= second - best >= np.broadcast_to(np.asarray(margin, dtype=float), (k, 4))[owner, sides]
+    return np.where(ok, owner, -1)
+
+
+def side_tolerance(extents: np.ndarray, frac: float, floor: float) -> np.ndarray:
+    """Per-side tolerance (K,4): ``frac`` of the extent's size on that axis, at least ``floor``."""
+    extents = np.asarray(extents, dtype=float).reshape(-1, 4)
+    size = extents[:, 2:] - extents[:, :2]
+    return np.tile(np.maximum(frac * size, floor), (1, 2))
+
+
+def _area(b: np.ndarray) -> np.ndarray:
+    return np.clip(b[..., 2] - b[..., 0], 0, None) * np.clip(b[..., 3] - b[..., 1], 0, None)
+
+
+def _intersection(a: np.ndarray, b: np.ndarray) -> np.ndarray:
+    """Intersection areas (N,M) of boxes a (N,4) and b (M,4)."""
+    lo = np.maximum(a[:, None, :2], b[None, :, :2])
+    hi = np.minimum(a[:, None, 2:], b[None, :, 2:])
+    return np.prod(np.clip(hi - lo, 0, None), axis=2)
+
+
+def split_merged(det_boxes: np.ndarray, pred_boxes: np.ndarray, config: MergeConfig | None = None) -> list[MergeSplit]:
+    """The detections (N,4) that hold two or more predicted track boxes (M,4), told apart.
+
+    A track belongs to the detection covering most of its predicted box (at least
+    ``min_cover``).  A detection is split when at least two of its tracks own one of its sides;
+    members owning none (hidden behind the others) get no box of their own.
+    """
+    cfg = config or MergeConfig()
+    det = np.asarray(det_boxes, dtype=float).reshape(-1, 4)
+    pred = np.asarray(pred_boxes, dtype=float).reshape(-1, 4)
+    if det.shape[0] == 0 or pred.shape[0] < 2:
+        return []
+    with np.errstate(invalid="ignore", divide="ignore"):
+        cover = _intersection(pred, det) / _area(pred)[:, None]  # (M,N)
+    cover = np.nan_to_num(cover)
+    best = np.argmax(cover, axis=1)
+    inside = cover[np.arange(pred.shape[0]), best] >= cfg.min_cover
+    out: list[MergeSplit] = []
+    for d in np.unique(best[inside]).tolist():
+        members = np.flatnonzero(inside & (best == d))
+        if members.size < 2:
+            continue
+        pm = pred[members]
+        inter = _intersection(pm, pm)
+        area = _area(pm)
+        with np.errstate(invalid="ignore", divide="ignore"):
+            iou = inter / (area[:, None] + area[None, :] - inter)
+        np.fill_diagonal(iou, 0.0)
+        if np.nan_to_num(iou).max() > cfg.max_mutual_iou:
+            continue
+        owner = side_owners(
+            det[d],
+            pm,
+            side_tolerance(pm, cfg.side_tol, cfg.side_tol_px),
+            side_tolerance(pm, cfg.side_margin, cfg.side_margin_px),
+        )
+        holders = np.unique(owner[owner >= 0])
+        if holders.size < 2:
+            continue
+        owned = owner[None, :] == holders[:, None]
+        out.append(MergeSplit(det=d, members=members[holders], owned=owned))
+    return out
+
+
+def box_extents(cal: Calibration, rel_corners: np.ndarray, centres: np.ndarray) -> np.ndarray:
+    """Image extents (K,4) of 3D boxes with corners ``rel_corners`` (K,8,3) m about road ``centres`` (K,2)."""
+    k = rel_corners.shape[0]
+    pts = rel_corners + np.concatenate([centres, np.zeros((k, 1))], axis=1)[:, None, :]
+    img = road_to_image(cal, pts.reshape(-1, 3)).reshape(k, 8, 2)
+    return np.concatenate([img.min(axis=1), img.max(axis=1)], axis=1)
+
+
+def shift_fit(
+    cal: Calibration,
+    rel_corners: np.ndarray,
+    centres: np.ndarray,
+    observed: np.ndarray,
+    owned: np.ndarray,
+    side_std_px: float,
+    prior_std_m: float = 100.0,
+    iterations: int = 2,
+) -> tuple[np.ndarray, np.ndarray]:
+    """Road centres (K,2) and their covariances (K,2,2) that put each vehicle's known 3D box where
+    the image sides it owns are seen.
+
+    Each member of a merged blob keeps its shape (``rel_corners``, from its own earlier box) and
+    is moved on the road from its predicted centre until its projected box's owned sides meet
+    the blob's (Gauss-Newton on the road shift; side noise ``side_std_px``).  One owned side
+    measures one direction only: the covariance is then long (``prior_std_m``) across it, which
+    a Kalman update reads as no information there.
+    """
+    rel = np.asarray(rel_corners, dtype=float).reshape(-1, 8, 3)
+    c = np.asarray(centres, dtype=float).reshape(-1, 2).copy()
+    obs = np.asarray(observed, dtype=float).reshape(-1, 4)
+    w = np.asarray(owned, dtype=float).reshape(-1, 4) / side_std_px**2
+    k = c.shape[0]
+    step = 0.05  # metres: finite differences of the projected sides
+    prior = np.eye(2) / prior_std_m**2
+    info = np.broadcast_to(prior, (k, 2, 2))
+    for _ in range(iterations):
+        base = box_extents(cal, rel, c)
+        jac = np.stack(
+            [(box_extents(cal, rel, c + step * e) - base) / step for e in np.eye(2)], axis=2
+        )  # (K,4,2) pixels per metre
+        r = np.where(w > 0, obs - base, 0.0)
+        info = np.einsum("ksa,ks,ksb->kab", jac, w, jac) + prior
+        grad = np.einsum("ksa,ks,ks->ka", jac, w, r)
+        c = c + np.linalg.solve(info, grad[..., None])[..., 0]
+    return c, np.linalg.inv(info)
