@@ -65,6 +65,9 @@ class DangerConfig(BaseModel):
         description="a crash is predicted only this far ahead or more: nearer, box noise decides and a warning"
         " is too late to act on (crash_detected takes over)",
     )
+    predict_max_coast_s: NonNeg = Field(
+        0.1, description="crash_predicted only between vehicles both measured within this (not coasting)"
+    )
     predict_min_closing_mps: NonNeg = Field(0.3, description="crash_predicted only between vehicles closing this fast")
     opposite_min_deg: Annotated[float, Field(gt=90, le=180)] = Field(
         150.0, description="vehicles heading apart by more than this pass in opposite lanes ..."

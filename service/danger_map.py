@@ -8,13 +8,15 @@ danger of a cell is the probability that two or more vehicles occupy it:
 
     D = 1 - Π(1-p_i) - Σ_i p_i Π_{j≠i}(1-p_j)
 
-evaluated in the log domain with certain occupancy (p = 1) counted apart, so it stays exact where
-footprints are sharp.  Only vehicles whose windows overlap another's can make danger, so only
-they are rasterised: the cost follows the close pairs, not the traffic.  For the same reason a
-two-vehicle group's danger is evaluated only where its two windows intersect, and a footprint's
-raster only around its bounding box; both give exactly the numbers the whole windows would.
-Windows are blurred in one batch padded to the largest, unless that padding would more than double
-a large batch (young tracks' wide covariances beside sharp ones): then by size class.
+evaluated in product form, the vehicles added one by one to P(none), P(exactly one) and
+P(two or more): sums of non-negative products, exact where footprints are sharp (p = 1) and
+without the cancellation of the difference form where the danger is tiny. Only vehicles whose
+windows overlap another's can make danger, so only they are rasterised: the cost follows the close
+pairs, not the traffic. For the same reason a two-vehicle group's danger is evaluated only where its
+two windows intersect, and a footprint's raster only around its bounding box; both give exactly the
+numbers the whole windows would. Windows are blurred in one batch padded to the largest, unless that
+padding would more than double a large batch (young tracks' wide covariances beside sharp ones):
+then by size class.
 """
 
 from __future__ import annotations
@@ -75,23 +77,20 @@ class DangerMapResult:
 
 def combine_danger(p: np.ndarray, axis: int = 0) -> np.ndarray:
     """P(two or more occupied) from independent occupancy probabilities ``p`` along ``axis``."""
-    p = np.clip(np.asarray(p, dtype=np.float64), 0.0, 1.0)
-    ones = p >= _ONE
-    c1 = ones.sum(axis=axis)
-    q = np.where(ones, 0.0, p)
-    log0 = np.log1p(-q).sum(axis=axis)
-    ratio = (q / (1.0 - q)).sum(axis=axis)
-    return _danger_from_sums(c1, log0, ratio)
+    p = np.moveaxis(np.clip(np.asarray(p, dtype=np.float64), 0.0, 1.0), axis, 0)
+    none, one, two = np.ones(p.shape[1:]), np.zeros(p.shape[1:]), np.zeros(p.shape[1:])
+    for pk in p:
+        none, one, two = _add_occupant(none, one, two, pk)
+    return np.minimum(two, 1.0)
 
 
-def _danger_from_sums(c1: np.ndarray, log0: np.ndarray, ratio: np.ndarray) -> np.ndarray:
-    # c1 certain occupants; log0 = Σ log(1-p) and ratio = Σ p/(1-p) over the uncertain ones:
-    # P0 = e^log0, P1 = e^log0·ratio, so D = 1 - e^log0·(1 + ratio) = -expm1(log0) - e^log0·ratio.
-    d_one = -np.expm1(log0)
-    d = d_one - np.exp(log0) * ratio  # d_none
-    np.copyto(d, d_one, where=c1 == 1)
-    d[c1 >= 2] = 1.0
-    return np.clip(d, 0.0, 1.0, out=d)
+def _add_occupant(
+    none: np.ndarray, one: np.ndarray, two: np.ndarray, p: np.ndarray
+) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+    # P(no occupant), P(exactly one), P(two or more) after one more independent occupant of probability
+    # p: a sum of non-negative products, so no cancellation where the danger is tiny beside p (the
+    # difference form 1 - P0 - P1 loses it there) and exact where occupancy is certain (p = 1).
+    return none * (1.0 - p), one * (1.0 - p) + none * p, two + one * p
 
 
 def _window_bounds(fp: np.ndarray, cov: np.ndarray, cfg: DangerConfig) -> tuple[np.ndarray, np.ndarray]:
@@ -352,11 +351,11 @@ def _atlas(
 
     ``win`` holds M windows, each in one of ``n_groups`` groups.  Returns the flat danger atlas, each
     group's canvas (lattice lo ix, iy, width, height) and its start in the atlas.  A group's canvas
-    covers all of its windows, the sums over their cells taken by one bincount per sum for every
-    group at once.  Most groups are two vehicles, though, and danger needs two occupants: with
-    ``overlap_only`` such a group's canvas is the intersection of its two windows (elsewhere the
-    formula gives 0, up to round-off), and its danger is computed there directly, adding the same
-    two terms in the same order as the bincount would.
+    covers all of its windows; its members are added to it one at a time (`_add_occupant`), the
+    i-th members of every group at once.  Most groups are two vehicles, though, and danger needs two
+    occupants: with ``overlap_only`` such a group's canvas is the intersection of its two windows
+    (elsewhere the danger is 0), and its danger is the product there, to the bit what adding the two
+    members gives.
     """
     m = len(win.i0)
     i0 = win.i0
@@ -369,7 +368,7 @@ def _atlas(
     if overlap_only:
         two = np.nonzero(np.bincount(group, minlength=n_groups)[group] == 2)[0]  # windows, ascending
         o = np.argsort(group[two], kind="stable")
-        ab = two[o].reshape(-1, 2)  # (a, b), a < b: the bincount's order of the terms
+        ab = two[o].reshape(-1, 2)  # (a, b), a < b: the order the general case would add them in
         plo = np.maximum(i0[ab[:, 0]], i0[ab[:, 1]])
         phi = np.minimum(i0[ab[:, 0]] + size_w[ab[:, 0]], i0[ab[:, 1]] + size_w[ab[:, 1]])
         meet = np.all(phi > plo, axis=1)  # windows that do not meet: left to the general case
@@ -379,75 +378,66 @@ def _atlas(
     size = wh[:, 0] * wh[:, 1]
     start = np.concatenate([[0], np.cumsum(size)[:-1]])
     total = int(size.sum())
-    danger = np.zeros(total)
     general = np.ones(m, dtype=bool)
     general[pair_a] = general[pair_b] = False
-    if np.any(general):
-        # The sums are taken on the general groups' canvases only, packed in their own atlas: the
-        # pairs' canvases are filled below, and each cell's sum adds the same terms in the same order.
-        is_gen = np.ones(n_groups, dtype=bool)
-        is_gen[pair_g] = False
-        gen_g = np.nonzero(is_gen)[0]
-        gen_size = size[gen_g]
-        gen_start = np.zeros(n_groups, dtype=np.int64)
-        gen_start[gen_g] = np.concatenate([[0], np.cumsum(gen_size)[:-1]])
-        gen_total = int(gen_size.sum())
+    if not np.any(general):
+        danger = np.zeros(total)
+    else:
+        # The general groups' members are added to their canvases in the atlas itself (the pairs'
+        # canvases, also there, are overwritten below), rank by rank: a window's rank is its place
+        # in its group, and within one rank every group has one window, so its cells are distinct.
         gk = np.nonzero(general)[0]
+        order = np.argsort(group[gk], kind="stable")
+        g_sorted = group[gk][order]
+        first = np.concatenate([[0], np.nonzero(np.diff(g_sorted))[0] + 1])
+        rank = np.empty(len(gk), dtype=np.int64)
+        rank[order] = np.arange(len(gk)) - np.repeat(first, np.diff(np.concatenate([first, [len(gk)]])))
         shapes = win.rows[gk] * (1 << 32) + win.cols[gk]
-        flats, pvs = [], []
-        for shape in np.unique(shapes).tolist():  # one pass per window size (usually one)
-            k = gk[shapes == shape]
-            rows, cols = int(win.rows[k[0]]), int(win.cols[k[0]])
-            g = group[k]
-            off = i0[k] - lo[g]
-            w = wh[g, 0]
-            rr = np.arange(rows)[None, :, None]
-            cc = np.arange(cols)[None, None, :]
-            flats.append(
-                (
-                    gen_start[g][:, None, None]
+        p_none, p_one, p_two = np.ones(total), np.zeros(total), np.zeros(total)
+        last = int(rank.max())
+        for r in range(last + 1):
+            in_rank = rank == r
+            for shape in np.unique(shapes[in_rank]).tolist():  # one pass per window size (usually one)
+                k = gk[in_rank & (shapes == shape)]
+                rows, cols = int(win.rows[k[0]]), int(win.cols[k[0]])
+                g = group[k]
+                off = i0[k] - lo[g]
+                w = wh[g, 0]
+                rr = np.arange(rows)[None, :, None]
+                cc = np.arange(cols)[None, None, :]
+                idx = (
+                    start[g][:, None, None]
                     + (off[:, 1, None, None] + rr) * w[:, None, None]
                     + off[:, 0, None, None]
                     + cc
                 ).ravel()
-            )
-            # one size: whole windows, a block copy each; else gathered from the flat store
-            flat_k = None if win.p3 is not None else (win.base[k][:, None, None] + rr * cols + cc).ravel()
-            pvs.append(win.p3[k].ravel() if flat_k is None else win.values[flat_k])
-        flat, pv = (flats[0], pvs[0]) if len(flats) == 1 else (np.concatenate(flats), np.concatenate(pvs))
-        live = pv > 0
-        flat, pv = flat[live], pv[live]
-        ones = pv >= _ONE
-        q = np.where(ones, 0.0, pv)
-        c1 = np.bincount(flat, weights=ones, minlength=gen_total)
-        log0 = np.bincount(flat, weights=np.log1p(-q), minlength=gen_total)
-        ratio = np.bincount(flat, weights=q / (1.0 - q), minlength=gen_total)
-        d_gen = _danger_from_sums(c1, log0, ratio)
-        if gen_total == total:
-            danger = d_gen
-        else:
-            danger[np.repeat(start[gen_g] - gen_start[gen_g], gen_size) + np.arange(gen_total)] = d_gen
+                # one size: whole windows, a block copy each; else gathered from the flat store
+                if win.p3 is not None:
+                    pr = win.p3[k].ravel()
+                else:
+                    pr = win.values[(win.base[k][:, None, None] + rr * cols + cc).ravel()]
+                live = pr > 0  # an empty cell of a window changes no probability
+                idx, pr = idx[live], pr[live]
+                if r == 0:  # `_add_occupant` on (1, 0, 0), to the bit
+                    p_none[idx], p_one[idx] = 1.0 - pr, pr
+                elif r == last:  # only P(two or more) is read after the last
+                    p_two[idx] += p_one[idx] * pr
+                else:
+                    p_none[idx], p_one[idx], p_two[idx] = _add_occupant(p_none[idx], p_one[idx], p_two[idx], pr)
+        danger = np.minimum(p_two, 1.0, out=p_two)
     if len(pair_g):
-        # Only the cells of each pair's canvas, row-major: a rectangle of each of its two windows.
-        y0a, x0a = (lo[pair_g, 1] - i0[pair_a, 1]).tolist(), (lo[pair_g, 0] - i0[pair_a, 0]).tolist()
-        y0b, x0b = (lo[pair_g, 1] - i0[pair_b, 1]).tolist(), (lo[pair_g, 0] - i0[pair_b, 0]).tolist()
-        hs, ws = wh[pair_g, 1].tolist(), wh[pair_g, 0].tolist()
-        parts = []
-        for win_k, y0, x0 in ((pair_a.tolist(), y0a, x0a), (pair_b.tolist(), y0b, x0b)):
-            for k, ya, xa, h, w in zip(win_k, y0, x0, hs, ws, strict=True):
-                parts.append(win.window(k)[ya : ya + h, xa : xa + w].ravel())
-        pk = np.concatenate(parts)
-        one = pk >= _ONE
-        qk = np.where(one, 0.0, pk)
-        lk, rk = np.log1p(-qk), qk / (1.0 - qk)
-        h = len(pk) // 2
-        d = _danger_from_sums((0.0 + one[:h]) + one[h:], (0.0 + lk[:h]) + lk[h:], (0.0 + rk[:h]) + rk[h:])
-        if len(pair_g) == n_groups:  # the canvases are the pairs', in order
-            danger = d
-        else:
-            n_cells = size[pair_g]
-            first = np.cumsum(n_cells) - n_cells
-            danger[np.repeat(start[pair_g] - first, n_cells) + np.arange(h)] = d
+        # Only the cells of each pair's canvas, row-major: a rectangle of each of its two windows, and
+        # P(both) there (what `_add_occupant` gives for two, to the bit), written into the atlas.
+        ya, xa = (lo[pair_g, 1] - i0[pair_a, 1]).tolist(), (lo[pair_g, 0] - i0[pair_a, 0]).tolist()
+        yb, xb = (lo[pair_g, 1] - i0[pair_b, 1]).tolist(), (lo[pair_g, 0] - i0[pair_b, 0]).tolist()
+        hs, ws, s0 = wh[pair_g, 1].tolist(), wh[pair_g, 0].tolist(), start[pair_g].tolist()
+        for q, (a, b) in enumerate(zip(pair_a.tolist(), pair_b.tolist(), strict=True)):
+            h, w = hs[q], ws[q]
+            np.multiply(
+                win.window(a)[ya[q] : ya[q] + h, xa[q] : xa[q] + w],
+                win.window(b)[yb[q] : yb[q] + h, xb[q] : xb[q] + w],
+                out=danger[s0[q] : s0[q] + h * w].reshape(h, w),
+            )
     canvas = np.concatenate([lo, wh], axis=1)
     return danger, canvas, start
 

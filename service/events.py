@@ -264,6 +264,8 @@ class _Vehicle:
     last_seen: float = -math.inf
     last_live: float = -math.inf  # last time vehicles passed it fast (its lane is live)
     decel: float = 0.0  # speed drop rate over decel_window_s, m/s²
+    n_obs: int = -1  # fixes its track had at the last frame
+    last_fix: float = -math.inf  # when its fix count last changed (a new measurement)
 
     def push(self, t: float, speed: float, vel: np.ndarray, heading: np.ndarray, window: float) -> None:
         self.prev_speed = self.speeds[-1] if self.speeds else None
@@ -443,11 +445,15 @@ class EventEngine:
         with np.errstate(divide="ignore", invalid="ignore"):
             head = batch.vel / batch.speed[:, None]  # used only where speed > 0.5: vel / speed, all at once
         vel = batch.vel
-        for k, (vid, sp) in enumerate(zip(batch.ids.tolist(), batch.speed.tolist(), strict=True)):
+        for k, (vid, sp, n) in enumerate(
+            zip(batch.ids.tolist(), batch.speed.tolist(), batch.n_obs.tolist(), strict=True)
+        ):
             mem = self._vehicles.get(vid)
             if mem is None:
                 mem = self._vehicles[vid] = _Vehicle()
             mem.push(t, sp, vel[k], head[k], w)
+            if n != mem.n_obs:
+                mem.n_obs, mem.last_fix = n, t
 
     @staticmethod
     def _mid(batch: VehicleBatch, i: int, j: int) -> tuple[float, float]:
@@ -689,6 +695,8 @@ class EventEngine:
                 continue
             if min(batch.n_obs[i], batch.n_obs[j]) < cfg.predict_min_obs:
                 continue
+            if t - min(self._vehicles[p].last_fix for p in pr.pair) > cfg.predict_max_coast_s:
+                continue  # a coasting track's course is an extrapolation already
             if max(batch.speed[i], batch.speed[j]) * KMH < cfg.min_conflict_speed_kmh:
                 continue
             # A prediction is about vehicles still apart and closing; touching ones are the
