@@ -2,20 +2,10 @@
 
 from __future__ import annotations
 
-import itertools
-
 import numpy as np
+from test_danger import _brute_force  # P(>= 2 occupied) by enumerating every occupancy pattern
 
 from service.danger_map import _atlas, _Windows, combine_danger
-
-
-def _brute_force(p: np.ndarray) -> np.ndarray:
-    """P(>= 2 occupied) by enumerating every occupancy pattern (a sum of non-negative products)."""
-    out = np.zeros(p.shape[1:])
-    for pattern in itertools.product((0, 1), repeat=len(p)):
-        if sum(pattern) >= 2:
-            out += np.prod([pk if z else 1 - pk for pk, z in zip(p, pattern, strict=True)], axis=0)
-    return out
 
 
 def _difference_form(p: np.ndarray) -> np.ndarray:
