@@ -348,10 +348,15 @@ def box3d_from_contour(
     return boxes[0]
 
 
+def road_corners_m(cal: Calibration, bounds: np.ndarray) -> np.ndarray:
+    """(K,8,3) corners in road metres (x along, y across, z up) of boxes with ``bounds`` (K,6), in corner order."""
+    b = np.asarray(bounds, dtype=float).reshape(-1, 3, 2)
+    return b[:, np.arange(3), _CORNER_BOUNDS] * cal.metres_per_unit
+
+
 def box_road_corners_m(cal: Calibration, box: Box3D) -> np.ndarray:
     """(8,3) corners in road metres (x along, y across, z up), in the box's corner order."""
-    b = box.bounds.reshape(3, 2)
-    return b[np.arange(3), _CORNER_BOUNDS] * cal.metres_per_unit
+    return road_corners_m(cal, box.bounds)[0]
 
 
 def footprint_m(cal: Calibration, box: Box3D) -> np.ndarray:

@@ -9,7 +9,7 @@ from dataclasses import dataclass, field
 
 import numpy as np
 
-from service.box3d import Box3D, box_road_corners_m, boxes3d_from_contours
+from service.box3d import Box3D, boxes3d_from_contours, road_corners_m
 from service.calibration import Calibration
 from service.danger import FrameMeasures
 from service.danger_config import DangerConfig
@@ -164,7 +164,10 @@ class CameraPipeline:
             return dets, fully_visible, {}
         mean, pcov = self.kinematics.predict([max(t - self._kin_t, 0.0)], np.asarray(ids, dtype=np.int64))
         centres, pcov = mean[:, 0], pcov[:, 0]
-        rel = np.stack([self._box_shape(self.records[i].box3d) for i in ids])
+        # Each vehicle's last 3D box, about its footprint centre (corners, metres).
+        bounds = np.stack([self.records[i].box3d.bounds for i in ids])
+        rel = road_corners_m(self.cal, bounds)
+        rel[..., :2] -= ((bounds[:, [0, 2]] + bounds[:, [1, 3]]) / 2 * self.cal.metres_per_unit)[:, None, :]
         splits = split_merged(boxes_of(dets), box_extents(self.cal, rel, centres), cfg.merge)
         if not splits:
             return dets, fully_visible, {}
@@ -202,12 +205,6 @@ class CameraPipeline:
                 out.append(Detection(box=box, score=parent.score, cls=parent.cls))
                 vis.append(bool(fully_visible[di]))
         return out, np.asarray(vis, dtype=bool), parts
-
-    def _box_shape(self, box: Box3D) -> np.ndarray:
-        """A 3D box's corners (8,3) m about its footprint centre."""
-        corners = box_road_corners_m(self.cal, box)
-        mid = (corners.min(axis=0) + corners.max(axis=0)) / 2
-        return corners - np.array([mid[0], mid[1], 0.0])
 
     def _measure_parts(
         self, tracks: list[Track], parts: dict[int, _Part | None]
