@@ -270,13 +270,14 @@ def test_a_calibration_uploaded_while_the_worker_runs_changes_the_reported_speed
     before: dict[tuple[int, int], float] = {}
     after: dict[tuple[int, int], float] = {}
     put_at: float | None = None
+    applied_loop: int | None = None
 
     def ratios() -> list[float]:
         return [after[f] / before[f] for f in sorted(set(before) & set(after)) if before[f] > 10.0]
 
     with connect(f"{e2e_api.ws_url}/api/v1/ws/cameras/crash?last_id=0", open_timeout=10, max_size=None) as ws:
         assert json.loads(ws.recv(timeout=10))["type"] == "hello"
-        deadline = time.monotonic() + 60
+        deadline = time.monotonic() + 90
         while len(ratios()) < 25:
             assert time.monotonic() < deadline, f"too few comparable frames: {len(before)} before, {len(after)} after"
             msg = json.loads(ws.recv(timeout=10))
@@ -293,13 +294,20 @@ def test_a_calibration_uploaded_while_the_worker_runs_changes_the_reported_speed
                 continue
             # The same moment of two loops, with as many vehicles: their summed speeds compare, whichever
             # track ids they got this time round.
+            # Each loop of the file starts a fresh pipeline at frame 0, but the upload rebuilds it mid-loop
+            # (a fresh background model and fresh tracks there): "after" frames come only from loops that
+            # began once the new calibration was surely applied, so both sides start the same way.
             speed, f = sum(v["speed_kmh"] for v in st["vehicles"]), (st["frame"] % n, len(st["vehicles"]))
+            loop = st["frame"] // n
             if put_at is None or st["captured_at"] < put_at - 0.2:
                 before[f] = speed
             elif st["captured_at"] > put_at + 1.0:  # the worker polls the version a few times a second
-                after[f] = speed
+                if applied_loop is None:
+                    applied_loop = loop
+                elif loop > applied_loop:
+                    after[f] = speed
     print(f"\nspeed ratio after/before the doubled scale: median {np.median(ratios()):.3f} over {len(ratios())} frames")
-    assert float(np.median(ratios())) == pytest.approx(2.0, rel=0.2), ratios()
+    assert float(np.median(ratios())) == pytest.approx(2.0, rel=0.1), ratios()
 
 
 def test_an_http_camera_that_goes_away_comes_back_by_reconnecting(
