@@ -26,7 +26,10 @@ from service.types import Detection, Track
 
 KMH = 3.6
 REPORTED_HORIZONS = (0.12, 0.24)  # the paper's, written into every vehicle state
-DANGER_HORIZONS = (0.12, 0.24, 0.5, 1.0, 1.5, 2.0)
+# The danger map looks at snapshots: between two of them a fast-closing pair can touch and, in its
+# constant-velocity prediction, pass through the other (4.5 m bodies closing at 20 m/s overlap for
+# under half a second).  0.75 s closes the widest gap where a warning still has time to act.
+DANGER_HORIZONS = (0.12, 0.24, 0.5, 0.75, 1.0, 1.5, 2.0)
 STAGES = ("detect", "track", "box3d", "kinematics", "danger")
 
 

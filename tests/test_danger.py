@@ -280,6 +280,21 @@ def test_danger_map_predicts_a_rear_end_contact_ahead_of_time():
     assert res.peak[res.horizons <= 0.5].max() < 0.05  # nothing yet at 0.5 s
 
 
+def test_the_pipeline_horizons_catch_a_fast_closing_contact_between_half_and_one_second():
+    """Follower at 30 m/s, leader at 5 m/s, 14 m apart: contact at 0.56 s, and by 1.0 s the constant-velocity
+    predictions have passed through each other.  Snapshots at 0.5 s and 1.0 s alone see no danger at all;
+    the pipeline's 0.75 s horizon catches the contact."""
+    from service.pipeline import DANGER_HORIZONS
+
+    coarse = batch([[0, 0], [18.5, 0]], [[30, 0], [5, 0]], horizons=(0.12, 0.24, 0.5, 1.0, 1.5, 2.0))
+    assert danger_map(coarse, DangerConfig()).predictions == []
+    b = batch([[0, 0], [18.5, 0]], [[30, 0], [5, 0]], horizons=DANGER_HORIZONS)
+    [pred] = danger_map(b, DangerConfig()).predictions
+    assert pred.pair == (1, 2)
+    assert pred.horizon_s == 0.75
+    assert pred.contact_s == pytest.approx(14.0 / 25.0, abs=0.03)
+
+
 def test_young_tracks_stay_out_of_the_danger_map():
     """A track with fewer than `predict_min_obs` fixes has a velocity that is still mostly its prior: the same
     rear-end course predicts nothing until both tracks are mature."""
