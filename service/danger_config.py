@@ -58,7 +58,7 @@ class DangerConfig(BaseModel):
     crash_danger: Prob = Field(0.5, description="crash_predicted when a cell's danger reaches this")
     crash_predicted_sustain_s: NonNeg = Field(0.16, description="danger must stay high this long")
     predict_min_obs: Annotated[int, Field(ge=1)] = Field(
-        10, description="crash_predicted only for tracks with this many fixes (a young track's velocity is a guess)"
+        6, description="crash_predicted only for tracks with this many fixes (a young track's velocity is a guess)"
     )
     predict_min_lead_s: NonNeg = Field(
         0.25,
