@@ -603,15 +603,17 @@ def test_a_contact_between_vaguely_placed_vehicles_is_no_crash():
 
 def test_no_crash_is_predicted_from_a_coasting_track():
     """The rear-end approach with the follower's track coasting (no new fix, its fix count frozen) from
-    1.0 s before the contact: its course is an extrapolation already, no ground for a warning."""
+    the frame it has enough fixes for a prediction: its course is an extrapolation already, no ground for
+    a warning."""
     cfg = DangerConfig()
+    mature = cfg.predict_min_obs - 1  # the frame at which n_obs reaches predict_min_obs
     for coast, predicted in ((True, 0), (False, 1)):
         engine = EventEngine(cfg, camera="cam1")
         alerts: list[Alert] = []
         for k in range(int(round(T_CONTACT / DT))):
             t = k * DT
             b = make_batch(rear_end(t), n_obs=k + 1)
-            if coast and t >= T_CONTACT - 1.0:
-                b.n_obs[0] = int(round((T_CONTACT - 1.0) / DT))
+            if coast and k >= mature:
+                b.n_obs[0] = cfg.predict_min_obs
             alerts += engine.step(k, t, b)
-        assert len(of(alerts, "crash_predicted")) == predicted, coast
+        assert len({a.id for a in of(alerts, "crash_predicted")}) == predicted, coast  # incidents
