@@ -35,6 +35,7 @@ measurement covariance, instead of dragging the state.
 
 from __future__ import annotations
 
+import math
 from collections.abc import Sequence
 from dataclasses import dataclass
 from typing import Literal
@@ -273,27 +274,140 @@ def _full_mats(dt: np.ndarray, order: int, q: np.ndarray, period: int | None = N
 def _imm_mats(dt: np.ndarray, cfg: KinematicsConfig, period: int | None = None) -> tuple[np.ndarray, np.ndarray]:
     """F, Q (2M,S,S) of the IMM's two modes, steady CV (rows :M) then manoeuvre CA (rows M:), for steps dt (M,)."""
     u, inv = _unique_steps(np.asarray(dt, dtype=float).reshape(-1), period)
-    quiet, jerk = cfg.imm_densities()
-    key = ("imm", quiet.tobytes(), jerk.tobytes(), u.tobytes())
-    mats = _MATS.get(key)
-    if mats is None:  # both modes' matrices of the distinct steps, stacked
-        F0, Q0, _ = _unique_mats(u, 2, quiet, cv6=True)
-        F1, Q1, _ = _unique_mats(u, 3, jerk)
-        mats = (np.concatenate([F0, F1]), np.concatenate([Q0, Q1]))
+    F, Q = _mode_mats(u, cfg)
+    return F[inv].swapaxes(0, 1).reshape(-1, 6, 6), Q[inv].swapaxes(0, 1).reshape(-1, 6, 6)
+
+
+_TABLES: dict[tuple, tuple[np.ndarray, np.ndarray, np.ndarray, np.ndarray]] = {}
+
+
+def _mode_key(cfg: KinematicsConfig) -> tuple:
+    """The knobs that set the F, Q tables of ``cfg``'s Kalman model (both modes for the IMM)."""
+    if cfg.model == "imm":
+        return (
+            "imm",
+            cfg.imm_quiet_accel_std_along,
+            cfg.imm_quiet_accel_std_across,
+            cfg.maneuver_time_s,
+            cfg.imm_jerk_std_along,
+            cfg.imm_jerk_std_across,
+            cfg.jerk_time_s,
+        )
+    if cfg.model == "ca":
+        return ("ca", cfg.jerk_std_along, cfg.jerk_std_across, cfg.jerk_time_s)
+    return ("cv", cfg.accel_std_along, cfg.accel_std_across, cfg.maneuver_time_s)
+
+
+def _mode_tables(cfg: KinematicsConfig) -> tuple[tuple, np.ndarray, np.ndarray, np.ndarray, np.ndarray]:
+    """Key and (J,S,S) exponent / coefficient tables of F and Q for the J modes of ``cfg``'s model.
+
+    The same tables as `_unique_mats` builds them (a CV mode of the IMM embedded in the CA state,
+    zero outside its block), precomputed once so that a frame's new step costs two powers.
+    """
+    key = _mode_key(cfg)
+    tab = _TABLES.get(key)
+    if tab is None:
+        if cfg.model == "imm":
+            modes, S = tuple(zip((2, 3), cfg.imm_densities(), strict=True)), 6
+        else:
+            modes, S = ((cfg.order, cfg.process_density()),), 2 * cfg.order
+        e_f, c_f, e_q, q_m = (np.zeros((len(modes), S, S)) for _ in range(4))
+        for j, (order, q) in enumerate(modes):
+            eF, cF, eQ, cQ, axis = _templates(order)
+            k = 2 * order
+            qa = np.asarray(q, dtype=float)
+            e_f[j, :k, :k], c_f[j, :k, :k], e_q[j, :k, :k] = eF, cF, eQ
+            q_m[j, :k, :k] = np.where(axis >= 0, qa[np.maximum(axis, 0)], 0.0) * cQ
+        tab = (e_f, c_f, e_q, q_m)
+        if len(_TABLES) >= 64:  # one entry per model configuration; bound it all the same
+            _TABLES.clear()
+        _TABLES[key] = tab
+    return (key, *tab)
+
+
+def _mode_mats(u: np.ndarray, cfg: KinematicsConfig) -> tuple[np.ndarray, np.ndarray]:
+    """F, Q (U,J,S,S) of every mode of ``cfg``'s model for the steps u (U,) (cached per steps).
+
+    Entry by entry the numbers of `_unique_mats` (``dt^e * c``), so that any grouping of the
+    steps gives the same matrices.
+    """
+    key, e_f, c_f, e_q, q_m = _mode_tables(cfg)
+    k = (key, u.tobytes())
+    mats = _MATS.get(k)
+    if mats is None:
+        uu = u[:, None, None, None]
+        mats = (uu**e_f * c_f, uu**e_q * q_m)
         if len(_MATS) >= 256:
             _MATS.clear()
-        _MATS[key] = mats
-    both = np.concatenate([inv, inv + len(u)])
-    return mats[0][both], mats[1][both]
+        _MATS[k] = mats
+    return mats
 
 
-def _inv2(S: np.ndarray) -> np.ndarray:
-    """Inverse of a stack of 2x2 matrices (closed form: faster than np.linalg.inv for tiny ones)."""
+def _sandwich(F: np.ndarray, P: np.ndarray) -> np.ndarray:
+    """``F_j P_jm F_jᵀ`` (J,M,R,R) for each mode's F_j (J,R,S) and its covariances P_j (J,M,S,S).
+
+    ``F @ P @ Fᵀ`` per matrix costs one BLAS call per matrix and product.  With F shared by all
+    vehicles of a mode, every mode's F (stacked) multiplies all the P laid side by side, then the
+    mode's F P (stacked) multiply all the Fᵀ: two calls in all, keeping the blocks of the same
+    mode.  Every entry is the same dot product of the same numbers as the per-matrix product's.
+    """
+    J, R, S = F.shape
+    M = P.shape[1]
+    Fall = F.reshape(J * R, S)
+    FP = Fall @ P.transpose(2, 0, 1, 3).reshape(S, J * M * S)  # every F_j times every P
+    FP = np.diagonal(FP.reshape(J, R, J, M, S), axis1=0, axis2=2)  # F_j P_jm: (R,M,S,J)
+    G = (FP.transpose(3, 1, 0, 2).reshape(J * M * R, S) @ Fall.T).reshape(J, M, R, J, R)
+    return np.diagonal(G, axis1=0, axis2=3).transpose(3, 0, 1, 2)  # (J,M,R,R)
+
+
+def _step_mats(dt: np.ndarray, cfg: KinematicsConfig, P: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+    """F and ``F P Fᵀ + Q`` (J*M,S,S) of one Kalman step of dt (M,) for the covariances P (J*M,S,S).
+
+    Rows mode-major (J modes of ``cfg``'s model, M vehicles each), as `_imm_mats` stacks them.  In
+    a frame nearly always every vehicle has the same step: then each mode's F is shared
+    (`_sandwich`).
+    """
+    d = np.asarray(dt, dtype=float).reshape(-1)
+    M = d.size
+    if M and (d == d[0]).all():
+        Fu, Qu = _mode_mats(d[:1], cfg)
+        J, S = Fu.shape[1], Fu.shape[-1]
+        FPFQ = _sandwich(Fu[0], P.reshape(J, M, S, S)) + Qu[0][:, None]
+        return np.repeat(Fu[0], M, axis=0), FPFQ.reshape(J * M, S, S)
+    u, inv = _unique_steps(d)
+    Fu, Qu = _mode_mats(u, cfg)
+    S = Fu.shape[-1]
+    F, Q = Fu[inv].swapaxes(0, 1).reshape(-1, S, S), Qu[inv].swapaxes(0, 1).reshape(-1, S, S)
+    return F, F @ P @ np.swapaxes(F, -1, -2) + Q
+
+
+def _dot_last(t: np.ndarray) -> np.ndarray:
+    """Sum of the products ``t`` over the last axis (even length), in the order ``np.einsum`` takes.
+
+    einsum's dot kernel adds two lanes (even and odd terms) and then the lanes; a prediction's
+    few rows of F times the state cost one such tiny dot per row, for which einsum's per-row
+    overhead was most of the time.  The same additions on whole arrays give the same numbers.
+    """
+    even, odd = t[..., 0], t[..., 1]
+    for k in range(2, t.shape[-1], 2):
+        even = even + t[..., k]
+        odd = odd + t[..., k + 1]
+    return even + odd
+
+
+def _inv2(S: np.ndarray, with_det: bool = False) -> np.ndarray | tuple[np.ndarray, np.ndarray]:
+    """Inverse of a stack of 2x2 matrices (closed form: faster than np.linalg.inv for tiny ones).
+
+    ``with_det``: also their determinants (the ones the inverse divides by).
+    """
     a, b, c, d = S[..., 0, 0], S[..., 0, 1], S[..., 1, 0], S[..., 1, 1]
     det = a * d - b * c
     out = np.empty_like(S)
     out[..., 0, 0], out[..., 0, 1], out[..., 1, 0], out[..., 1, 1] = d / det, -b / det, -c / det, a / det
-    return out
+    return (out, det) if with_det else out
+
+
+_LOG_2PI = np.log(2 * np.pi)
 
 
 def _sym(P: np.ndarray) -> np.ndarray:
@@ -319,31 +433,32 @@ def _kf_step(
     z: np.ndarray,
     R: np.ndarray,
     gate_chi2: float,
+    FPFQ: np.ndarray | None = None,
 ) -> tuple[np.ndarray, np.ndarray, np.ndarray, np.ndarray, np.ndarray]:
     """Predict with F, Q then update with position z, for a batch.
 
+    ``FPFQ``: ``F P Fᵀ + Q`` when the caller has it already (`_step_mats`; Q is then unused).
     Returns x, P, x_pred, P_pred, the log-likelihood of each measurement (N,) and its squared
     Mahalanobis distance before any down-weighting (N,).
     """
     xp = np.einsum("nij,nj->ni", F, x)
-    Pp = _sym(F @ P @ np.swapaxes(F, -1, -2) + Q)
+    Pp = _sym(F @ P @ np.swapaxes(F, -1, -2) + Q if FPFQ is None else FPFQ)
     y = z - xp[:, :2]
     S = Pp[:, :2, :2] + R
-    Si = _inv2(S)
+    Si, det = _inv2(S, with_det=True)
     d2 = np.einsum("ni,nij,nj->n", y, Si, y)
     d2_raw = d2
-    if np.isfinite(gate_chi2):
+    if math.isfinite(gate_chi2):
         scale = np.maximum(1.0, d2 / gate_chi2)
-        if np.any(scale > 1.0):
+        if (scale > 1.0).any():
             # Inflate R so that the outlier sits on the gate: a Huber-like bounded influence.
             S = Pp[:, :2, :2] + R * scale[:, None, None]
-            Si = _inv2(S)
+            Si, det = _inv2(S, with_det=True)
             d2 = np.einsum("ni,nij,nj->n", y, Si, y)
     K = Pp[:, :, :2] @ Si
     xn = xp + np.einsum("nij,nj->ni", K, y)
     Pn = _sym(Pp - K @ S @ np.swapaxes(K, -1, -2))
-    det = S[:, 0, 0] * S[:, 1, 1] - S[:, 0, 1] * S[:, 1, 0]
-    loglik = -0.5 * (d2 + np.log(det)) - np.log(2 * np.pi)
+    loglik = -0.5 * (d2 + np.log(det)) - _LOG_2PI
     return xn, Pn, xp, Pp, loglik, d2_raw
 
 
@@ -403,6 +518,8 @@ class RoadKinematics:
             self._mu = np.zeros((cap, 2))
         self._t_now: float | None = None
         self._last_ids = np.zeros(0, dtype=np.int64)
+        self._var_default: tuple[tuple, np.ndarray] = ((), np.zeros(2))  # (stds, their variances)
+        self._known: tuple[np.ndarray, np.ndarray] | None = None  # (ids, slots) of _slot, until it changes
 
     # ------------------------------------------------------------------ public
     @property
@@ -436,35 +553,41 @@ class RoadKinematics:
         self._t_now = t if self._t_now is None else max(self._t_now, t)
         self._expire(t)
         slots, new = self._slots_for(ids_a)
-        old = ~new
-        if np.any(new):
+        any_new = bool(new.any())
+        if any_new:
             self._init(slots[new], xy_a[new], R[new], t)
-        if np.any(old):
-            so = slots[old]
+        if not new.all():
+            # (the usual frame: every vehicle known, none new -- no sub-selection to copy)
+            old = ~new if any_new else slice(None)
+            so, z_o, R_o = (slots[old], xy_a[old], R[old]) if any_new else (slots, xy_a, R)
             dt = t - self._t[so]
-            if np.any(dt <= 0):
+            if (dt <= 0).any():
                 bad = ids_a[old][dt <= 0]
                 raise ValueError(
                     f"RoadKinematics.update: time t={t} is not after the last observation of vehicle(s) "
                     f"{bad.tolist()}; observations of a vehicle must have increasing timestamps"
                 )
             if self.config.model == "smooth":
-                self._smooth_step(so, dt, xy_a[old])
+                self._smooth_step(so, dt, z_o)
             else:
                 second = self._n[so] == 1
-                if np.any(second):
-                    self._two_point_init(so[second], dt[second], xy_a[old][second], R[old][second])
-                rest = ~second
-                if np.any(rest):
-                    sr = so[rest]
-                    if self._imm:
-                        self._imm_step(sr, dt[rest], xy_a[old][rest], R[old][rest])
+                any_second = bool(second.any())
+                if any_second:
+                    self._two_point_init(so[second], dt[second], z_o[second], R_o[second])
+                if not second.all():
+                    if any_second:
+                        rest = ~second
+                        sr, dr, zr, Rr = so[rest], dt[rest], z_o[rest], R_o[rest]
                     else:
-                        F, Q = _model_mats(dt[rest], self.config)
-                        zr, Rr = xy_a[old][rest], R[old][rest]
-                        xn, Pn, _, _, _, d2 = _kf_step(self._x[sr], self._P[sr], F, Q, zr, Rr, self.config.gate_chi2)
+                        sr, dr, zr, Rr = so, dt, z_o, R_o
+                    if self._imm:
+                        self._imm_step(sr, dr, zr, Rr)
+                    else:
+                        Pr = self._P[sr]
+                        F, FPFQ = _step_mats(dr, self.config, Pr)
+                        xn, Pn, _, _, _, d2 = _kf_step(self._x[sr], Pr, F, None, zr, Rr, self.config.gate_chi2, FPFQ)
                         jump = self._jumps(sr, d2)
-                        if np.any(jump):
+                        if jump.any():
                             xn[jump], Pn[jump] = self._anchor(xn[jump], Pn[jump], zr[jump], Rr[jump])
                         self._x[sr], self._P[sr] = xn, Pn
             self._t[so] = t
@@ -487,7 +610,7 @@ class RoadKinematics:
         predicted over the longer interval from its own last observation.
         """
         h = np.asarray(horizons, dtype=float).reshape(-1)
-        if h.size == 0 or not np.all(np.isfinite(h)) or np.any(h < 0):
+        if h.size == 0 or not np.isfinite(h).all() or (h < 0).any():
             raise ValueError(f"RoadKinematics.predict: horizons must be finite seconds >= 0, got {horizons!r}")
         ids_a = self._last_ids if ids is None else self._check_ids(ids)
         slots = self._lookup(ids_a)
@@ -495,34 +618,62 @@ class RoadKinematics:
         if n == 0:
             return np.zeros((0, nh, 2)), np.zeros((0, nh, 2, 2))
         t_now = self._t_now if self._t_now is not None else 0.0
-        he = (t_now - self._t[slots])[:, None] + h[None, :]  # (N,H) effective horizons
+        age = t_now - self._t[slots]  # (N,) time since each vehicle's last observation
         if self.config.model == "smooth":
-            return self._smooth_predict(slots, he)
+            return self._smooth_predict(slots, age[:, None] + h[None, :])
         if not self._imm:
-            F, Q = _full_mats(he.reshape(-1), self.config.order, self.config.process_density(), period=nh)
-            return self._gauss_predict(self._x[slots], self._P[slots], F, Q, n, nh)
+            mean, cov = self._mode_predict(age, h, self._x[slots][None], self._P[slots][None])
+            return mean[0], cov[0]
         # IMM: moment-matched mixture of the two modes' predictions (mode probabilities held).
         first = self._n[slots] < 2  # one observation: the combined prior is the whole story
-        # Both modes in one batch (rows :n steady, n: manoeuvre): the rows are independent.
-        F, Q = _imm_mats(he.reshape(-1), self.config, period=nh)
-        xj = np.where(first[None, :, None], self._x[slots][None], self._xm[slots].swapaxes(0, 1))
-        Pj = np.where(first[None, :, None, None], self._P[slots][None], self._Pm[slots].swapaxes(0, 1))
-        S = xj.shape[2]
-        if n > 1:
-            m_j, c_j = self._gauss_predict(xj.reshape(2 * n, S), Pj.reshape(2 * n, S, S), F, Q, 2 * n, nh)
-        else:  # one call per mode for a single vehicle (see `_imm_step`)
-            parts = [
-                self._gauss_predict(xj[j], Pj[j], F[j * nh : (j + 1) * nh], Q[j * nh : (j + 1) * nh], 1, nh)
-                for j in (0, 1)
-            ]
-            m_j, c_j = np.concatenate([m for m, _ in parts]), np.concatenate([cv for _, cv in parts])
-        mu = np.where(first[:, None], np.array([1.0, 0.0]), self._mu[slots])[:, None, :, None]  # (N,1,2,1)
-        M = m_j.reshape(2, n, nh, 2).transpose(1, 2, 0, 3)  # (N,H,2modes,2)
-        mean = (mu * M).sum(2)
-        d = M - mean[:, :, None, :]
-        C = c_j.reshape(2, n, nh, 2, 2).transpose(1, 2, 0, 3, 4)
-        cov = (mu[..., None] * (C + d[..., :, None] * d[..., None, :])).sum(2)
+        xj = self._xm[slots].swapaxes(0, 1)
+        Pj = self._Pm[slots].swapaxes(0, 1)
+        mu = self._mu[slots]
+        if np.any(first):
+            xj = np.where(first[None, :, None], self._x[slots][None], xj)
+            Pj = np.where(first[None, :, None, None], self._P[slots][None], Pj)
+            mu = np.where(first[:, None], np.array([1.0, 0.0]), mu)
+        (m0, m1), (c0, c1) = self._mode_predict(age, h, xj, Pj)
+        # The sums over the two modes, in the order the (N,H,2,...) sums over the mode axis take.
+        mu0, mu1 = mu[:, 0, None, None], mu[:, 1, None, None]
+        mean = mu0 * m0 + mu1 * m1
+        d0, d1 = m0 - mean, m1 - mean
+        cov = mu0[..., None] * (c0 + d0[..., :, None] * d0[..., None, :]) + mu1[..., None] * (
+            c1 + d1[..., :, None] * d1[..., None, :]
+        )
         return mean, _sym(cov)
+
+    def _mode_predict(
+        self, age: np.ndarray, h: np.ndarray, xj: np.ndarray, Pj: np.ndarray
+    ) -> tuple[np.ndarray, np.ndarray]:
+        """Predicted centre means (J,N,H,2) and covariances (J,N,H,2,2) of the J mode states xj, Pj.
+
+        The numbers of `_gauss_predict` at the effective horizons ``age[:, None] + h``.  When every
+        vehicle was seen at the same time (the usual frame) they share one set of horizons: the
+        position rows of F of all modes and horizons are stacked into one (J*2H,S) matrix and each
+        product of ``F P Fᵀ`` is one matrix product for all vehicles and modes (the wanted 2x2
+        blocks, same mode and horizon, are on its diagonal).
+        """
+        J, n, S = xj.shape
+        nh = h.size
+        if (age == age[0]).all():
+            F, Q = _mode_mats(age[0] + h, self.config)  # (H,J,S,S)
+            Fp = F[:, :, :2, :].transpose(1, 0, 2, 3)  # (J,H,2,S)
+            mean = _dot_last(Fp[:, None] * xj[:, :, None, None, :])
+            G = _sandwich(Fp.reshape(J, 2 * nh, S), Pj).reshape(J, n, nh, 2, nh, 2)
+            hh = np.arange(nh)
+            cov = G[:, :, hh, :, hh, :].transpose(1, 2, 0, 3, 4)  # same horizon: (J,N,H,2,2)
+            return mean, _sym(cov + Q[:, :, :2, :2].transpose(1, 0, 2, 3)[:, None])
+        u, inv = _unique_steps((age[:, None] + h[None, :]).reshape(-1), nh)
+        F, Q = _mode_mats(u, self.config)
+        F, Q = F[inv], Q[inv]  # (N*H,J,S,S)
+        Fp = F[:, :, :2, :].transpose(1, 0, 2, 3).reshape(J, n, nh, 2, S)
+        mean = _dot_last(Fp * xj[:, :, None, None, :])
+        Fv = Fp.reshape(J, n, 2 * nh, S)
+        B = ((Fv @ Pj) @ np.swapaxes(Fv, -1, -2)).reshape(J, n, nh, 2, nh, 2)
+        hh = np.arange(nh)
+        cov = B[:, :, hh, :, hh, :].transpose(1, 2, 0, 3, 4)  # (J,N,H,2,2)
+        return mean, _sym(cov + Q[:, :, :2, :2].transpose(1, 0, 2, 3).reshape(J, n, nh, 2, 2))
 
     def _predict_full(self, slots: np.ndarray, he: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
         """Full-state prediction (N,S), (N,S,S) of Kalman-model vehicles over horizons he (N,)."""
@@ -550,10 +701,15 @@ class RoadKinematics:
     def _gauss_predict(
         x: np.ndarray, P: np.ndarray, F: np.ndarray, Q: np.ndarray, n: int, nh: int
     ) -> tuple[np.ndarray, np.ndarray]:
+        """Centre mean (n,nh,2) and covariance (n,nh,2,2) of states x, P under F, Q (n*nh,S,S), matrix by matrix.
+
+        The plain formulation of one mode's prediction, which `_mode_predict` computes in fewer,
+        larger operations (kept as the reference the equivalence tests compare with).
+        """
         S = x.shape[1]
         Fp = F.reshape(n, nh, S, S)[:, :, :2, :]
         Qp = Q.reshape(n, nh, S, S)[:, :, :2, :2]
-        mean = np.einsum("nhij,nj->nhi", Fp, x)
+        mean = _dot_last(Fp * x[:, None, None, :])
         cov = _sym(Fp @ P[:, None] @ np.swapaxes(Fp, -1, -2) + Qp)
         return mean, cov
 
@@ -563,6 +719,7 @@ class RoadKinematics:
             s = self._slot.pop(int(i), None)
             if s is not None:
                 self._free.append(s)
+                self._known = None
         keep = np.array([i in self._slot for i in self._last_ids.tolist()], dtype=bool)
         self._last_ids = self._last_ids[keep] if keep.size else self._last_ids
 
@@ -581,7 +738,7 @@ class RoadKinematics:
                 f"RoadKinematics.update: xy must have shape (N, 2) = ({ids_a.size}, 2) for {ids_a.size} ids, "
                 f"got {xy_a.shape}"
             )
-        if not np.all(np.isfinite(xy_a)):
+        if not np.isfinite(xy_a).all():
             bad = ids_a[~np.all(np.isfinite(xy_a), axis=1)]
             raise ValueError(
                 f"RoadKinematics.update: positions must be finite metres; vehicle(s) {bad.tolist()} have NaN/inf "
@@ -596,7 +753,11 @@ class RoadKinematics:
 
     def _meas_cov(self, meas_std: np.ndarray | None, n: int) -> np.ndarray:
         if meas_std is None:
-            var = np.broadcast_to(self.config.measurement_var(), (n, 2))
+            c = self.config
+            key = (c.measurement_std_m, c.measurement_std_across_m)
+            if self._var_default[0] != key:
+                self._var_default = (key, c.measurement_var())
+            var = self._var_default[1][None, :]
         else:
             s = np.asarray(meas_std, dtype=float)
             if s.shape == (n,):
@@ -615,8 +776,12 @@ class RoadKinematics:
     def _expire(self, t: float) -> None:
         if not self._slot:
             return
-        known = np.fromiter(self._slot.keys(), dtype=np.int64, count=len(self._slot))
-        slots = np.fromiter(self._slot.values(), dtype=np.int64, count=len(self._slot))
+        if self._known is None:
+            self._known = (
+                np.fromiter(self._slot.keys(), dtype=np.int64, count=len(self._slot)),
+                np.fromiter(self._slot.values(), dtype=np.int64, count=len(self._slot)),
+            )
+        known, slots = self._known
         stale = known[t - self._t[slots] > self.config.max_idle_s]
         if stale.size:
             self.forget(stale)
@@ -641,6 +806,10 @@ class RoadKinematics:
             self._mu = np.concatenate([self._mu, np.zeros((pad, 2))])
 
     def _slots_for(self, ids: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+        got = [self._slot.get(i) for i in ids.tolist()]
+        if None not in got:  # every vehicle known already (the usual frame)
+            return np.array(got, dtype=np.int64), np.zeros(ids.size, dtype=bool)
+        self._known = None
         slots = np.empty(ids.size, dtype=np.int64)
         new = np.zeros(ids.size, dtype=bool)
         for k, i in enumerate(ids.tolist()):
@@ -753,20 +922,25 @@ class RoadKinematics:
         # Both modes' Kalman steps in one batch (rows :n steady, n: manoeuvre): the rows are independent.
         # A single vehicle keeps one call per mode: numpy sums a multi-operand einsum in another order
         # over a length-1 batch axis than over a longer one, and the numbers must not depend on that.
-        F, Q = _imm_mats(dt, c)
         S = x0.shape[2]
+        P0 = P0.swapaxes(0, 1).reshape(2 * n, S, S)
+        F, FPFQ = _step_mats(dt, c, P0)
         if n > 1:
             xn, Pn, _, _, lj, d2j = _kf_step(
                 x0.swapaxes(0, 1).reshape(2 * n, S),
-                P0.swapaxes(0, 1).reshape(2 * n, S, S),
+                P0,
                 F,
-                Q,
+                None,
                 np.concatenate([z, z]),
                 np.concatenate([R, R]),
                 c.gate_chi2,
+                FPFQ,
             )
         else:
-            steps = [_kf_step(x0[:, j], P0[:, j], F[j : j + 1], Q[j : j + 1], z, R, c.gate_chi2) for j in (0, 1)]
+            steps = [
+                _kf_step(x0[:, j], P0[j : j + 1], F[j : j + 1], None, z, R, c.gate_chi2, FPFQ[j : j + 1])
+                for j in (0, 1)
+            ]
             xn, Pn, _, _, lj, d2j = (np.concatenate(parts) for parts in zip(*steps, strict=True))
         L = lj.reshape(2, n).T
         L = np.exp(L - L.max(axis=1, keepdims=True))
@@ -777,7 +951,7 @@ class RoadKinematics:
         X = xn.reshape(2, n, S).swapaxes(0, 1)
         PP = Pn.reshape(2, n, S, S).swapaxes(0, 1)
         jump = self._jumps(slots, np.minimum(d2j[:n], d2j[n:]))  # a jump only if both modes reject it
-        if np.any(jump):
+        if jump.any():
             X[jump], PP[jump] = self._anchor(X[jump], PP[jump], z[jump, None, :], R[jump, None])
         x = np.einsum("nj,njs->ns", mu_new, X)
         dx = X - x[:, None, :]

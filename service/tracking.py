@@ -134,7 +134,7 @@ def buffered(boxes: np.ndarray, b: float | np.ndarray) -> np.ndarray:
     b = np.broadcast_to(np.asarray(b, dtype=float), (boxes.shape[0],))[:, None]
     w = boxes[:, 2:3] - boxes[:, 0:1]
     h = boxes[:, 3:4] - boxes[:, 1:2]
-    return boxes + b * np.hstack([-w, -h, w, h])
+    return boxes + b * np.concatenate([-w, -h, w, h], axis=1)
 
 
 def buffered_iou(a: np.ndarray, b: np.ndarray, buf: np.ndarray) -> np.ndarray:
@@ -145,16 +145,21 @@ def buffered_iou(a: np.ndarray, b: np.ndarray, buf: np.ndarray) -> np.ndarray:
     """
     a = np.asarray(a, dtype=float).reshape(-1, 4)
     b = np.asarray(b, dtype=float).reshape(-1, 4)
-    k = np.asarray(buf, dtype=float).reshape(-1, 1, 1)
-    ga = buffered(a, np.asarray(buf, dtype=float).reshape(-1))[:, None, :]  # (N,1,4)
-    wb = (b[:, 2] - b[:, 0])[None, :, None]
-    hb = (b[:, 3] - b[:, 1])[None, :, None]
-    gb = b[None, :, :] + k * np.concatenate([-wb, -hb, wb, hb], axis=2)  # (N,M,4)
-    ix = np.clip(np.minimum(ga[..., 2], gb[..., 2]) - np.maximum(ga[..., 0], gb[..., 0]), 0.0, None)
-    iy = np.clip(np.minimum(ga[..., 3], gb[..., 3]) - np.maximum(ga[..., 1], gb[..., 1]), 0.0, None)
+    k = np.asarray(buf, dtype=float).reshape(-1, 1)
+    # The buffered corners one coordinate at a time, a's (N,1) and b's (N,M): the numbers of
+    # `buffered` and of one (N,M,4) array, without building those.
+    wa, ha = a[:, 2:3] - a[:, 0:1], a[:, 3:4] - a[:, 1:2]
+    ax1, ay1 = a[:, 0:1] + k * -wa, a[:, 1:2] + k * -ha
+    ax2, ay2 = a[:, 2:3] + k * wa, a[:, 3:4] + k * ha
+    wb = (b[:, 2] - b[:, 0])[None, :]
+    hb = (b[:, 3] - b[:, 1])[None, :]
+    bx1, by1 = b[None, :, 0] + k * -wb, b[None, :, 1] + k * -hb
+    bx2, by2 = b[None, :, 2] + k * wb, b[None, :, 3] + k * hb
+    ix = np.clip(np.minimum(ax2, bx2) - np.maximum(ax1, bx1), 0.0, None)
+    iy = np.clip(np.minimum(ay2, by2) - np.maximum(ay1, by1), 0.0, None)
     inter = ix * iy
-    area_a = (ga[..., 2] - ga[..., 0]) * (ga[..., 3] - ga[..., 1])
-    area_b = (gb[..., 2] - gb[..., 0]) * (gb[..., 3] - gb[..., 1])
+    area_a = (ax2 - ax1) * (ay2 - ay1)
+    area_b = (bx2 - bx1) * (by2 - by1)
     union = area_a + area_b - inter
     with np.errstate(invalid="ignore", divide="ignore"):
         return np.where(union > 0, inter / union, 0.0)
@@ -206,6 +211,13 @@ def _boxes_of(X: np.ndarray) -> np.ndarray:
     return np.column_stack([cx - w / 2.0, cy - h / 2.0, cx + w / 2.0, cy + h / 2.0])
 
 
+def _majority(votes: Counter) -> str:
+    """The most voted class; ties go to the first one voted (``Counter.most_common(1)``'s answer)."""
+    if len(votes) == 1:
+        return next(iter(votes))
+    return max(votes, key=votes.__getitem__)
+
+
 @dataclass
 class _TrackState:
     id: int
@@ -247,6 +259,10 @@ class Tracker:
         self._Q_unit = np.diag(np.r_[np.full(4, c.pos_noise**2), np.full(4, c.vel_noise**2)])
         self._R_unit = np.eye(4) * c.meas_noise**2
         self._F_cache: dict[int, np.ndarray] = {}
+        self._eye8 = np.eye(8)
+        # The stacked states (T,8), (T,8,8) of the last update, the row views the filters were handed
+        # (`_store`) and each live track's row: the next prediction gathers them instead of stacking.
+        self._stack: tuple[np.ndarray, np.ndarray, list[tuple[np.ndarray, np.ndarray]], np.ndarray] | None = None
 
     # ------------------------------------------------------------------ public
     @property
@@ -288,13 +304,13 @@ class Tracker:
 
         n_trk = len(self._tracks)
         trk_boxes = _boxes_of(X)
-        iou = iou_matrix(trk_boxes, boxes)
+        iou = None  # the plain IoU, only where a pass needs it (entry by entry the same numbers)
         if c.buffer > 0 or c.coast_buffer_growth > 0:
             tsu = np.array([s.time_since_update for s in self._tracks], dtype=float)
             b_trk = c.buffer + np.minimum(c.coast_buffer_growth * np.maximum(tsu - steps, 0.0), 1.0)
             biou = buffered_iou(trk_boxes, boxes, b_trk)
         else:
-            biou = iou
+            biou = iou = iou_matrix(trk_boxes, boxes)
 
         high = np.flatnonzero(scores >= c.high_score)
         low = np.flatnonzero((scores >= c.low_score) & (scores < c.high_score))
@@ -316,7 +332,7 @@ class Tracker:
             dtype=int,
         )
         if cand.size and low.size:
-            sub = iou[np.ix_(cand, low)]
+            sub = iou[np.ix_(cand, low)] if iou is not None else iou_matrix(trk_boxes[cand], boxes[low])
             m2_t, m2_d = self._assign(1.0 - sub, sub >= c.low_match_iou)
             pairs += list(zip(cand[m2_t].tolist(), low[m2_d].tolist(), strict=True))
 
@@ -341,6 +357,10 @@ class Tracker:
         alive = [s.time_since_update <= (c.max_age if s.confirmed else c.max_age_tentative) for s in self._tracks]
         self.removed_ids = [s.id for s, a in zip(self._tracks, alive, strict=True) if not a and s.confirmed]
         self._tracks = [s for s, a in zip(self._tracks, alive, strict=True) if a]
+        if self._stack is not None and not all(alive):
+            X0, P0, views, rows = self._stack
+            self._stack = (X0, P0, views, rows[np.flatnonzero(alive)])
+        n_live = len(self._tracks)
         for di in high.tolist():
             if di in used_d or scores[di] < c.start_score:
                 continue
@@ -349,10 +369,17 @@ class Tracker:
             if det_hists is not None:
                 s.hist = det_hists[di]
             self._tracks.append(s)
+        if len(self._tracks) != n_live:
+            self._stack = None  # new filters: stack them all next frame
 
-        out = [s for s in self._tracks if s.confirmed and s.time_since_update <= c.report_coasting]
-        out_boxes = _boxes_of(np.stack([s.kf.x for s in out])) if out else np.zeros((0, 4))
-        return [self._public(s, b) for s, b in zip(out, out_boxes, strict=True)]
+        k_out = [k for k, s in enumerate(self._tracks) if s.confirmed and s.time_since_update <= c.report_coasting]
+        out = [self._tracks[k] for k in k_out]
+        if not out:
+            return []
+        # The reported filters' states: their rows of the stack when every filter holds one.
+        X_out = X[self._stack[3][k_out]] if self._stack is not None else np.stack([s.kf.x for s in out])
+        vel = list(X_out[:, 4:6])  # one copy for all (each track's own row)
+        return [self._public(s, b, v) for s, b, v in zip(out, _boxes_of(X_out), vel, strict=True)]
 
     # ------------------------------------------------------------------ internals
     def _validate(self, detections: Sequence[Detection]) -> tuple[np.ndarray, np.ndarray]:
@@ -369,9 +396,9 @@ class Tracker:
             boxes = scores = None
         if (
             boxes is not None
-            and np.all(np.isfinite(boxes))
-            and np.all((boxes[:, 2] > boxes[:, 0]) & (boxes[:, 3] > boxes[:, 1]))
-            and np.all(np.isfinite(scores))
+            and np.isfinite(boxes).all()
+            and ((boxes[:, 2] > boxes[:, 0]) & (boxes[:, 3] > boxes[:, 1])).all()
+            and np.isfinite(scores).all()
         ):
             return boxes, scores
         boxes = np.empty((n, 4))
@@ -431,8 +458,17 @@ class Tracker:
         """
         if not self._tracks:
             return np.zeros((0, 8)), np.zeros((0, 8, 8))
-        X = np.stack([s.kf.x for s in self._tracks])
-        P = np.stack([s.kf.P for s in self._tracks])
+        X = P = None
+        if self._stack is not None and len(self._stack[3]) == len(self._tracks):
+            # Every filter still holds its row of the previous frame's stack: gather the rows
+            # instead of stacking the filters (a filter whose x or P was replaced forces the stack).
+            X0, P0, views, rows = self._stack
+            held = zip(self._tracks, rows.tolist(), strict=True)
+            if all(s.kf.x is views[r][0] and s.kf.P is views[r][1] for s, r in held):
+                X, P = X0[rows], P0[rows]
+        if X is None:
+            X = np.stack([s.kf.x for s in self._tracks])
+            P = np.stack([s.kf.P for s in self._tracks])
         # A size that would collapse: freeze the size change.
         X[:, 6] = np.where(X[:, 2] + steps * X[:, 6] <= 1.0, 0.0, X[:, 6])
         X[:, 7] = np.where(X[:, 3] + steps * X[:, 7] <= 1.0, 0.0, X[:, 7])
@@ -462,16 +498,18 @@ class Tracker:
         S = Pk[:, :4, :4] + R
         K = PHT @ np.linalg.inv(S)
         x = x + (K @ (z - x[:, :4])[:, :, None])[:, :, 0]
-        I_KH = np.broadcast_to(np.eye(8), Pk.shape).copy()
+        I_KH = np.repeat(self._eye8[None], len(ti), axis=0)
         I_KH[:, :, :4] -= K
         Pk = I_KH @ Pk @ np.swapaxes(I_KH, 1, 2) + K @ R @ np.swapaxes(K, 1, 2)
         X[ti], P[ti] = x, Pk
 
     def _store(self, X: np.ndarray, P: np.ndarray) -> None:
         """Hand each track's filter its row of the stacked states (T,8), (T,8,8)."""
-        for s, x, p in zip(self._tracks, X, P, strict=True):
+        views = list(zip(X, P, strict=True))
+        for s, (x, p) in zip(self._tracks, views, strict=True):
             kf = s.kf
             kf.x, kf.P = x, p
+        self._stack = (X, P, views, np.arange(len(views)))
 
     def _matched(self, s: _TrackState, det: Detection) -> None:
         s.hits += 1
@@ -506,16 +544,16 @@ class Tracker:
         ok = allowed[r, c]
         return r[ok], c[ok]
 
-    def _public(self, s: _TrackState, box: np.ndarray | None = None) -> Track:
+    def _public(self, s: _TrackState, box: np.ndarray | None = None, vel: np.ndarray | None = None) -> Track:
         return Track(
             id=s.id,
             box=s.box() if box is None else box,
-            cls=max(s.cls_votes, key=s.cls_votes.__getitem__),  # most_common(1)'s answer, ties included
+            cls=_majority(s.cls_votes),
             score=s.score,
             contour=s.contour,
             hits=s.hits,
             age=s.age,
             time_since_update=s.time_since_update,
             confirmed=s.confirmed,
-            extra={"det_index": s.det_index, "velocity_px": s.kf.x[4:6].copy()},
+            extra={"det_index": s.det_index, "velocity_px": s.kf.x[4:6].copy() if vel is None else vel},
         )
