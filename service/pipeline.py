@@ -60,6 +60,16 @@ class PipelineConfig:
     dims_max_rejects: int = 4
     # Touching vehicles in one blob told apart by their tracks' predictions (merge_split.py).
     merge: MergeConfig = field(default_factory=MergeConfig)
+    # A fix this far from the track's kinematic prediction, in metres and in standard deviations
+    # (both), is another vehicle: the image box went on with it (a track that left the picture
+    # taken over by one entering there, a blob handed across).  The track gets a new id, so that
+    # neither vehicle's speed or course is the other's.  Only after `switch_fixes` such fixes in a
+    # row: one bad fix (an occluded box, a box flickering between two blobs) is no new vehicle.
+    # Until then the far fixes are held back, then start the new vehicle's course, or are dropped
+    # as outliers once a fix agrees with the old course again.  switch_min_jump_m 0 disables.
+    switch_min_jump_m: float = 9.0
+    switch_sigmas: float = 5.0
+    switch_fixes: int = 2
 
 
 @dataclass
@@ -72,6 +82,9 @@ class VehicleRecord:
     measured: bool = False  # measured this frame
     dims: list[tuple[float, float]] = field(default_factory=list)  # recent (length, width), metres
     size_rejects: int = 0  # boxes in a row refused for their size
+    # Fixes in a row far beyond the kinematic prediction (`switch_*`), held back from the kinematics
+    # until they make a new vehicle or turn out to be outliers: (t, centre, noise).
+    far_fixes: list[tuple[float, np.ndarray, np.ndarray]] = field(default_factory=list)
 
 
 @dataclass
@@ -305,6 +318,20 @@ class CameraPipeline:
             self.kinematics.forget(gone)
             for i in gone:
                 del self.records[i]
+        for old, held in self._switched(measured, t).items():
+            new = self.tracker.split(old)
+            measured[new] = measured.pop(old)
+            rec = self.records[new] = self.records.pop(old)
+            rec.dims, rec.size_rejects = [], 0  # the size it learnt was the other vehicle's
+            self.kinematics.forget([old])
+            for t_h, xy_h, noise_h in held:  # the new vehicle's course starts with its held fixes
+                if noise_h.shape == (2,):
+                    self.kinematics.update([new], t_h, xy_h[None], meas_std=noise_h[None])
+                else:
+                    self.kinematics.update([new], t_h, xy_h[None], meas_cov=noise_h[None])
+            for tr in tracks:
+                if tr.id == old:
+                    tr.id = new
         if measured:
             ids = np.fromiter(measured, dtype=np.int64, count=len(measured))
             xy = np.stack([measured[i][0] for i in ids.tolist()])
@@ -324,6 +351,40 @@ class CameraPipeline:
         return batch_from_state(
             self.kinematics, report, rel, classes, self.horizons, min_obs=self.config.min_report_obs
         )
+
+    def _switched(
+        self, measured: dict[int, tuple[np.ndarray, np.ndarray]], t: float
+    ) -> dict[int, list[tuple[float, np.ndarray, np.ndarray]]]:
+        """Tracks whose last `switch_fixes` fixes all lay beyond `switch_min_jump_m` and `switch_sigmas`
+        of their kinematic prediction -> the earlier of those fixes (held back until now).
+
+        A far fix short of that count is taken out of ``measured`` and held; a near one drops the
+        held fixes (outliers).
+        """
+        cfg = self.config
+        if cfg.switch_min_jump_m <= 0 or self._kin_t is None or t <= self._kin_t:
+            return {}
+        known = set(self.kinematics.ids.tolist())
+        ids = np.array([i for i in measured if i in known], dtype=np.int64)
+        if ids.size == 0:
+            return {}
+        mean, cov = self.kinematics.predict(np.array([t - self._kin_t]), ids)
+        xy = np.stack([measured[i][0] for i in ids.tolist()])
+        R = np.stack([np.diag(n**2) if n.shape == (2,) else n for n in (measured[i][1] for i in ids.tolist())])
+        d = xy - mean[:, 0]
+        m2 = np.einsum("ni,nij,nj->n", d, np.linalg.inv(cov[:, 0] + R), d)
+        far = (np.hypot(d[:, 0], d[:, 1]) > cfg.switch_min_jump_m) & (m2 > cfg.switch_sigmas**2)
+        out = {}
+        for i, f in zip(ids.tolist(), far.tolist(), strict=True):
+            rec = self.records[i]
+            if not f:
+                rec.far_fixes = []
+            elif len(rec.far_fixes) + 1 >= cfg.switch_fixes:
+                out[i], rec.far_fixes = rec.far_fixes, []
+            else:
+                rec.far_fixes.append((t, *measured.pop(i)))
+                rec.measured = False
+        return out
 
     def _frame_state(self, frame_idx: int, t: float, batch: VehicleBatch, tracks: list[Track]) -> FrameState:
         boxes = {tr.id: tr.box for tr in tracks}

@@ -381,6 +381,19 @@ class Tracker:
         vel = list(X_out[:, 4:6])  # one copy for all (each track's own row)
         return [self._public(s, b, v) for s, b, v in zip(out, _boxes_of(X_out), vel, strict=True)]
 
+    def split(self, track_id: int) -> int:
+        """Give the live track ``track_id`` a new id, and return it.
+
+        For a caller that saw the track's road course break (its image box went on with another
+        vehicle): the old identity ends here, and the vehicle now in the box starts as a new one.
+        """
+        for s in self._tracks:
+            if s.id == track_id:
+                s.id = self._next_id
+                self._next_id += 1
+                return s.id
+        raise KeyError(f"Tracker.split: no live track with id {track_id}")
+
     # ------------------------------------------------------------------ internals
     def _validate(self, detections: Sequence[Detection]) -> tuple[np.ndarray, np.ndarray]:
         if isinstance(detections, Detection) or not isinstance(detections, Sequence):

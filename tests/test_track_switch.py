@@ -1,0 +1,105 @@
+"""An image track that goes on with another vehicle gets a new id (PipelineConfig.switch_*)."""
+
+from __future__ import annotations
+
+import numpy as np
+import pytest
+
+from service.pipeline import CameraPipeline, PipelineConfig
+from service.synth.camera import SynthCamera
+from service.tracking import Tracker
+from service.types import Detection
+
+FPS = 25.0
+T_SWITCH = 3.0
+KMH_A, KMH_B = 8.0 * 3.6, 16.0 * 3.6
+
+
+def _outline(cal, centre: np.ndarray) -> np.ndarray:
+    """Image corners (8,2) of a 4.5 x 1.8 x 1.5 m box standing at road position ``centre``."""
+    from service.geometry import road_to_image
+
+    off = np.array(np.meshgrid([-2.25, 2.25], [-0.9, 0.9], [0.0, 1.5], indexing="ij")).reshape(3, -1).T
+    return road_to_image(cal, np.concatenate([centre, [0.0]])[None, :] + off)
+
+
+class _HandoverCamera:
+    """Car A at 8 m/s going away; from ``T_SWITCH`` on (or only in frames ``only``) the one blob the
+    detector sees is car B instead, 11 m further along the lane at 16 m/s: far away their boxes overlap
+    enough in the image for the tracker to hand A's track on to B."""
+
+    def __init__(self, cal, only: set[int] | None = None) -> None:
+        self.cal = cal
+        self.only = only
+
+    def b_shown(self, k: int) -> bool:
+        return k in self.only if self.only is not None else k / FPS >= T_SWITCH
+
+    @staticmethod
+    def car_a(t: float) -> np.ndarray:
+        return np.array([40.0 + 8.0 * t, 0.0])
+
+    @staticmethod
+    def car_b(t: float) -> np.ndarray:
+        return np.array([40.0 + 8.0 * T_SWITCH + 11.0 + 16.0 * (t - T_SWITCH), 0.0])
+
+    def detect(self, frame: np.ndarray, t: float) -> list[Detection]:
+        import cv2
+
+        k = int(round(t * FPS))
+        pts = _outline(self.cal, self.car_b(t) if self.b_shown(k) else self.car_a(t))
+        hull = cv2.convexHull(pts.astype(np.float32)).reshape(-1, 2).astype(np.float64)
+        return [Detection(box=np.concatenate([pts.min(axis=0), pts.max(axis=0)]), score=0.9, cls="car", contour=hull)]
+
+
+def _run(config: PipelineConfig, only: set[int] | None = None, seconds: float = 5.0) -> list[dict[int, float]]:
+    """Per frame: reported vehicle id -> speed (km/h)."""
+    cal = SynthCamera(width=1280, height=720, height_m=8.0, pitch_deg=20.0, yaw_deg=-8.0, fov_deg=60.0).calibration()
+    pipe = CameraPipeline(cal, _HandoverCamera(cal, only), config)
+    frame = np.zeros((720, 1280, 3), np.uint8)
+    return [
+        {v.id: v.speed_kmh for v in pipe.process(frame, k / FPS, k).state.vehicles} for k in range(int(seconds * FPS))
+    ]
+
+
+def test_a_track_handed_on_to_another_vehicle_becomes_a_new_vehicle() -> None:
+    k0 = int(T_SWITCH * FPS)
+    # Without the rule the tracker's one id goes on with B (the scene is a real handover) ...
+    plain = _run(PipelineConfig(switch_min_jump_m=0.0))
+    (a_id,) = plain[k0 - 1]
+    assert all(set(s) <= {a_id} for s in plain[k0:]) and a_id in plain[-1]
+    # ... reporting a speed that is neither car's for a while after the handover.
+    assert abs(plain[k0 + 10][a_id] - KMH_B) > 5.0
+    states = _run(PipelineConfig())
+    (a_id,) = states[k0 - 1]
+    assert abs(states[k0 - 1][a_id] - KMH_A) < 1.5
+    # A's identity ends with A's fixes; B is a new vehicle from its second fix, and measured right.
+    assert all(a_id not in s for s in states[k0 + 2 :])
+    (b_id,) = states[-1]
+    assert b_id != a_id
+    first_b = next(k for k, s in enumerate(states) if b_id in s)
+    assert first_b <= k0 + 4
+    assert np.median([s[b_id] for s in states[k0 + 15 :]]) == pytest.approx(KMH_B, abs=1.5)
+
+
+def test_one_far_fix_is_an_outlier_not_a_new_vehicle() -> None:
+    k0 = int(T_SWITCH * FPS)
+    states = _run(PipelineConfig(), only={k0})
+    (a_id,) = states[k0 - 1]
+    assert all(set(s) == {a_id} for s in states[k0 - 1 :])
+    # The far fix was held back, then dropped: A's speed never saw it.
+    assert max(abs(s[a_id] - KMH_A) for s in states[k0 - 1 :]) < 1.5
+
+
+def test_tracker_split_gives_the_live_track_a_new_id() -> None:
+    tr = Tracker()
+    det = [Detection(box=np.array([100.0, 100.0, 160.0, 140.0]), score=0.9, cls="car")]
+    for k in range(5):
+        out = tr.update(det, k / FPS)
+    (track,) = out  # confirmed by now
+    new = tr.split(track.id)
+    assert new > track.id
+    (again,) = tr.update(det, 5 / FPS)
+    assert again.id == new and again.hits == track.hits + 1  # the same image track, a new identity
+    with pytest.raises(KeyError, match="no live track"):
+        tr.split(track.id)
