@@ -66,10 +66,12 @@ class PipelineConfig:
     # neither vehicle's speed or course is the other's.  Only after `switch_fixes` such fixes in a
     # row: one bad fix (an occluded box, a box flickering between two blobs) is no new vehicle.
     # Until then the far fixes are held back, then start the new vehicle's course, or are dropped
-    # as outliers once a fix agrees with the old course again.  switch_min_jump_m 0 disables.
+    # as outliers once a fix agrees with the old course again, or once `switch_hold_s` old (the
+    # track went unmeasured meanwhile).  switch_min_jump_m 0 disables.
     switch_min_jump_m: float = 9.0
     switch_sigmas: float = 5.0
     switch_fixes: int = 2
+    switch_hold_s: float = 0.5
 
 
 @dataclass
@@ -356,10 +358,10 @@ class CameraPipeline:
         self, measured: dict[int, tuple[np.ndarray, np.ndarray]], t: float
     ) -> dict[int, list[tuple[float, np.ndarray, np.ndarray]]]:
         """Tracks whose last `switch_fixes` fixes all lay beyond `switch_min_jump_m` and `switch_sigmas`
-        of their kinematic prediction -> the earlier of those fixes (held back until now).
+        of their kinematic prediction -> the earlier ones of those fixes (held back until now).
 
         A far fix short of that count is taken out of ``measured`` and held; a near one drops the
-        held fixes (outliers).
+        held fixes (outliers), and so does a hold older than `switch_hold_s`.
         """
         cfg = self.config
         if cfg.switch_min_jump_m <= 0 or self._kin_t is None or t <= self._kin_t:
@@ -377,6 +379,8 @@ class CameraPipeline:
         out = {}
         for i, f in zip(ids.tolist(), far.tolist(), strict=True):
             rec = self.records[i]
+            if rec.far_fixes and t - rec.far_fixes[0][0] > cfg.switch_hold_s:
+                rec.far_fixes = []
             if not f:
                 rec.far_fixes = []
             elif len(rec.far_fixes) + 1 >= cfg.switch_fixes:

@@ -103,3 +103,28 @@ def test_tracker_split_gives_the_live_track_a_new_id() -> None:
     assert again.id == new and again.hits == track.hits + 1  # the same image track, a new identity
     with pytest.raises(KeyError, match="no live track"):
         tr.split(track.id)
+
+
+class _GapCamera(_HandoverCamera):
+    """The handover, with the detector blind for 0.6 s right after B's first blob."""
+
+    def detect(self, frame: np.ndarray, t: float) -> list[Detection]:
+        k0 = int(T_SWITCH * FPS)
+        return [] if k0 + 1 <= int(round(t * FPS)) <= k0 + 15 else super().detect(frame, t)
+
+
+def test_a_far_fix_held_too_long_starts_no_course() -> None:
+    """B's first fix, 0.6 s before the next, is stale by then: with the default `switch_hold_s` the split
+    waits for a second fresh fix; were it kept, the split would come one frame earlier."""
+    cal = SynthCamera(width=1280, height=720, height_m=8.0, pitch_deg=20.0, yaw_deg=-8.0, fov_deg=60.0).calibration()
+    frame = np.zeros((720, 1280, 3), np.uint8)
+
+    def first_new_id(cfg: PipelineConfig) -> int:
+        pipe = CameraPipeline(cal, _GapCamera(cal), cfg)
+        for k in range(int(5.0 * FPS)):
+            ids = {v.id for v in pipe.process(frame, k / FPS, k).state.vehicles}
+            if ids - {1}:
+                return k
+        raise AssertionError("no new vehicle")
+
+    assert first_new_id(PipelineConfig()) == first_new_id(PipelineConfig(switch_hold_s=10.0)) + 1
