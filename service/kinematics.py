@@ -234,7 +234,7 @@ def _unique_mats(
 ) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
     """F, Q (U,S,S) of the distinct steps of ``dt`` and each step's index into them (cached per steps).
 
-    ``cv6``: the CV model (order 2) embedded in the CA state, as `_cv_in_ca` gives it.
+    ``cv6``: the CV model (order 2) embedded in the CA state (acceleration rows zero), the IMM's steady mode.
     """
     d = np.asarray(dt, dtype=float).reshape(-1)
     u, inv = _unique_steps(d, period)
@@ -412,12 +412,6 @@ _LOG_2PI = np.log(2 * np.pi)
 
 def _sym(P: np.ndarray) -> np.ndarray:
     return 0.5 * (P + np.swapaxes(P, -1, -2))
-
-
-def _cv_in_ca(dt: np.ndarray, q: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
-    """CV model embedded in the CA state: acceleration is forced to zero (its rows are zero)."""
-    F, Q, inv = _unique_mats(dt, 2, q, cv6=True)
-    return F[inv], Q[inv]
 
 
 def _model_mats(dt: np.ndarray, cfg: KinematicsConfig) -> tuple[np.ndarray, np.ndarray]:
@@ -683,11 +677,13 @@ class RoadKinematics:
             F, Q = _model_mats(he, self.config)
             x = np.einsum("nij,nj->ni", F, self._x[slots])
             return x, _sym(F @ self._P[slots] @ np.swapaxes(F, -1, -2) + Q)
-        quiet, jerk = self.config.imm_densities()
         first = self._n[slots] < 2
         mu = np.where(first[:, None], np.array([1.0, 0.0]), self._mu[slots])
+        n = slots.size
+        F2, Q2 = _imm_mats(he, self.config)  # rows :n steady CV, n: manoeuvre CA
         xs, Ps = [], []
-        for j, (F, Q) in enumerate((_cv_in_ca(he, quiet), _full_mats(he, 3, jerk))):
+        for j in (0, 1):
+            F, Q = F2[j * n : (j + 1) * n], Q2[j * n : (j + 1) * n]
             xj = np.where(first[:, None], self._x[slots], self._xm[slots, j])
             Pj = np.where(first[:, None, None], self._P[slots], self._Pm[slots, j])
             xs.append(np.einsum("nij,nj->ni", F, xj))

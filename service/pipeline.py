@@ -74,6 +74,11 @@ class PipelineConfig:
     switch_hold_s: float = 0.5
 
 
+def _noise_cov(noise: list[np.ndarray]) -> np.ndarray:
+    """(N,2,2) covariances of fixes given as per-axis stds (2,) or full covariances (2,2)."""
+    return np.stack([np.diag(n**2) if n.shape == (2,) else n for n in noise])
+
+
 @dataclass
 class VehicleRecord:
     """What the pipeline remembers of one track between frames."""
@@ -327,23 +332,14 @@ class CameraPipeline:
             rec.dims, rec.size_rejects = [], 0  # the size it learnt was the other vehicle's
             self.kinematics.forget([old])
             for t_h, xy_h, noise_h in held:  # the new vehicle's course starts with its held fixes
-                if noise_h.shape == (2,):
-                    self.kinematics.update([new], t_h, xy_h[None], meas_std=noise_h[None])
-                else:
-                    self.kinematics.update([new], t_h, xy_h[None], meas_cov=noise_h[None])
+                self._update_kinematics(np.array([new]), t_h, xy_h[None], [noise_h])
             for tr in tracks:
                 if tr.id == old:
                     tr.id = new
         if measured:
             ids = np.fromiter(measured, dtype=np.int64, count=len(measured))
             xy = np.stack([measured[i][0] for i in ids.tolist()])
-            # Plain fixes carry per-axis stds, merged-blob fixes full covariances; one call takes both.
-            noise = [measured[i][1] for i in ids.tolist()]
-            if all(n.shape == (2,) for n in noise):
-                self.kinematics.update(ids, t, xy, meas_std=np.stack(noise))
-            else:
-                cov = np.stack([np.diag(n**2) if n.shape == (2,) else n for n in noise])
-                self.kinematics.update(ids, t, xy, meas_cov=cov)
+            self._update_kinematics(ids, t, xy, [measured[i][1] for i in ids.tolist()])
             self._kin_t = t
         known = set(self.kinematics.ids.tolist())
         report = np.array([tr.id for tr in tracks if tr.id in known and tr.id in self.records], dtype=np.int64)
@@ -353,6 +349,13 @@ class CameraPipeline:
         return batch_from_state(
             self.kinematics, report, rel, classes, self.horizons, min_obs=self.config.min_report_obs
         )
+
+    def _update_kinematics(self, ids: np.ndarray, t: float, xy: np.ndarray, noise: list[np.ndarray]) -> None:
+        # Plain fixes carry per-axis stds, merged-blob fixes full covariances; one call takes both.
+        if all(n.shape == (2,) for n in noise):
+            self.kinematics.update(ids, t, xy, meas_std=np.stack(noise))
+        else:
+            self.kinematics.update(ids, t, xy, meas_cov=_noise_cov(noise))
 
     def _switched(
         self, measured: dict[int, tuple[np.ndarray, np.ndarray]], t: float
@@ -372,7 +375,7 @@ class CameraPipeline:
             return {}
         mean, cov = self.kinematics.predict(np.array([t - self._kin_t]), ids)
         xy = np.stack([measured[i][0] for i in ids.tolist()])
-        R = np.stack([np.diag(n**2) if n.shape == (2,) else n for n in (measured[i][1] for i in ids.tolist())])
+        R = _noise_cov([measured[i][1] for i in ids.tolist()])
         d = xy - mean[:, 0]
         m2 = np.einsum("ni,nij,nj->n", d, np.linalg.inv(cov[:, 0] + R), d)
         far = (np.hypot(d[:, 0], d[:, 1]) > cfg.switch_min_jump_m) & (m2 > cfg.switch_sigmas**2)
