@@ -6,7 +6,9 @@ stopped-vehicle latency.  Matching follows the paper: per frame, estimated vehic
 paired with true ones by position (Hungarian, gated); a track belongs to the true vehicle it
 was paired with most often; a true vehicle is recalled when one track (one-to-one, Hungarian) was
 paired with it in at least half of its measurable period (fully visible and not tiny: the
-paper's "measurement area").
+paper's "measurement area").  Predictions are also scored against what the track itself
+reported at the horizon (`own_track_errors`): no truth needed, the only reference BrnoCompSpeed
+(no position truth) gives, and it separates the predictor's error from the fixes' error.
 """
 
 from __future__ import annotations
@@ -53,6 +55,10 @@ class SceneScore:
     pos_err: list[float] = field(default_factory=list)
     pred_err: dict[str, list[float]] = field(default_factory=lambda: defaultdict(list))
     pred_speed_err: dict[str, list[float]] = field(default_factory=lambda: defaultdict(list))
+    # the same predictions against the track's own later estimate (no truth needed: the only
+    # reference BrnoCompSpeed offers, which has no position truth)
+    pred_own_err: dict[str, list[float]] = field(default_factory=lambda: defaultdict(list))
+    pred_own_speed_err: dict[str, list[float]] = field(default_factory=lambda: defaultdict(list))
     dist_along: list[float] = field(default_factory=list)  # relative errors
     dist_across: list[float] = field(default_factory=list)
     dist_along_abs: list[float] = field(default_factory=list)
@@ -68,6 +74,40 @@ def _read_jsonl(path: Path) -> list[dict]:
     if not path.exists():
         raise ValueError(f"{path} is missing; expected the output folder of `crashcast analyze`")
     return [json.loads(line) for line in path.read_text().splitlines() if line.strip()]
+
+
+def track_series(states: list[dict]) -> dict[int, tuple[np.ndarray, np.ndarray, np.ndarray]]:
+    """Each track's reported times, road positions (T, 2) and speeds (km/h), in time order."""
+    rows: dict[int, list[tuple[float, float, float, float]]] = defaultdict(list)
+    for st in states:
+        for e in st["vehicles"]:
+            rows[e["id"]].append((st["t"], e["x_m"], e["y_m"], e["speed_kmh"]))
+    out = {}
+    for tid, r in rows.items():
+        a = np.array(sorted(r))
+        out[tid] = (a[:, 0], a[:, 1:3], a[:, 3])
+    return out
+
+
+def own_track_errors(
+    series: dict[int, tuple[np.ndarray, np.ndarray, np.ndarray]],
+    tid: int,
+    t: float,
+    p: np.ndarray | list[float],
+    speed_kmh: float,
+    tol_s: float,
+) -> tuple[float, float] | None:
+    """Position (m) and speed (km/h) error of a prediction for time ``t`` against what track ``tid``
+    itself reported at that time (within ``tol_s``), or None when it reported nothing then.
+    The speed prediction is the speed now (the paper's: constant speed over the horizon).
+    """
+    ts, xy, spd = series[tid]
+    k = int(np.searchsorted(ts, t))
+    cand = [j for j in (k - 1, k) if 0 <= j < len(ts)]
+    j = min(cand, key=lambda j: abs(ts[j] - t)) if cand else None
+    if j is None or abs(ts[j] - t) > tol_s:
+        return None
+    return float(np.linalg.norm(np.asarray(p, dtype=float) - xy[j])), abs(speed_kmh - float(spd[j]))
 
 
 def _truth_table(truth: SceneTruth) -> dict[int, dict[int, int]]:
@@ -96,6 +136,8 @@ def score_scene(truth_dir: str | Path, analyze_dir: str | Path) -> SceneScore:
     table = _truth_table(truth)
     by_id = {v.id: v for v in truth.vehicles}
     series = _interp_truth(truth)
+    own = track_series(states)
+    t_of = {st["frame"]: st["t"] for st in states}
 
     # --- per-frame position matching -------------------------------------------------------
     pair_count: dict[tuple[int, int], int] = defaultdict(int)
@@ -164,7 +206,7 @@ def score_scene(truth_dir: str | Path, analyze_dir: str | Path) -> SceneScore:
     # --- speed, position, prediction errors ---------------------------------------------------
     seen: dict[int, int] = defaultdict(int)
     last: dict[int, tuple[float, int]] = {}
-    for _f, e, vid, k in matches:
+    for f, e, vid, k in matches:
         tid = e["id"]
         if owner.get(tid, (None,))[0] != vid:
             continue
@@ -184,6 +226,10 @@ def score_scene(truth_dir: str | Path, analyze_dir: str | Path) -> SceneScore:
             true = np.array([np.interp(tf, ts, xy[:, 0]), np.interp(tf, ts, xy[:, 1])])
             sc.pred_err[h].append(float(np.linalg.norm(np.asarray(p) - true)))
             sc.pred_speed_err[h].append(abs(e["speed_kmh"] - float(np.interp(tf, ts, spd))))
+            mine = own_track_errors(own, tid, t_of[f] + float(h), p, e["speed_kmh"], 0.5 / truth.fps)
+            if mine is not None:
+                sc.pred_own_err[h].append(mine[0])
+                sc.pred_own_speed_err[h].append(mine[1])
     for speed, vid in last.values():
         sc.speed_err_last.append(abs(speed - float(np.mean(by_id[vid].speed_kmh))))
 
@@ -305,6 +351,8 @@ def summarise(scores: list[SceneScore]) -> dict:
         "position_abs_m": _stats(cat("pos_err")),
         "prediction_abs_m": {h: _stats(cat_h("pred_err", h)) for h in ("0.12", "0.24")},
         "prediction_speed_abs_kmh": {h: _stats(cat_h("pred_speed_err", h)) for h in ("0.12", "0.24")},
+        "prediction_own_abs_m": {h: _stats(cat_h("pred_own_err", h)) for h in ("0.12", "0.24")},
+        "prediction_own_speed_abs_kmh": {h: _stats(cat_h("pred_own_speed_err", h)) for h in ("0.12", "0.24")},
         "distance_rel_along": _stats(cat("dist_along")),
         "distance_rel_across": _stats(cat("dist_across")),
         "distance_abs_along_m": _stats(cat("dist_along_abs")),
@@ -400,6 +448,26 @@ def markdown_table(summary: dict) -> str:
             "3.01 / 2.50",
         ),
     ]
+    for h, paper in (("0.12", "0.243 / 0.174"), ("0.24", "0.356 / 0.326")):
+        own = s["prediction_own_abs_m"][h]
+        rows.append(
+            (
+                f"Position prediction +{h} s, against the track's own later position (m)",
+                _fmt(own["mean"]),
+                _fmt(own["median"]),
+                paper,
+            )
+        )
+    for h, paper in (("0.12", "2.53 / 1.84"), ("0.24", "3.01 / 2.50")):
+        own = s["prediction_own_speed_abs_kmh"][h]
+        rows.append(
+            (
+                f"Speed prediction +{h} s, against the track's own later speed (km/h)",
+                _fmt(own["mean"]),
+                _fmt(own["median"]),
+                paper,
+            )
+        )
     lines = ["| measure | mean | median | paper (mean / median) |", "|---|---|---|---|"]
     lines += [f"| {a} | {b} | {c} | {d} |" for a, b, c, d in rows]
     lines.append("")
