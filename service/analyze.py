@@ -160,10 +160,20 @@ def analyze_video(
         "fps": summary.fps,
         "video_fps": info.fps,
         "image_size": [info.width, info.height],
+        # which video this is, so that `crashcast eval` can refuse to score it against another scene
+        "video": {"name": Path(video).name, "bytes": _file_bytes(video)},
         "ms_per_frame": per_frame,
     }
     (out / "timing.json").write_text(json.dumps(timing, indent=1))
     return summary
+
+
+def _file_bytes(video: str | Path) -> int | None:
+    """Size of a video file, None for a stream (rtsp://, a device)."""
+    try:
+        return Path(video).stat().st_size
+    except OSError:
+        return None
 
 
 class _HandedDetections:

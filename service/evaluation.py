@@ -76,6 +76,26 @@ def _read_jsonl(path: Path) -> list[dict]:
     return [json.loads(line) for line in path.read_text().splitlines() if line.strip()]
 
 
+def _check_same_video(truth_dir: Path, analyze_dir: Path, truth: SceneTruth, states: list[dict]) -> None:
+    """Refuse to score an analysis of another video: every figure would be silently wrong."""
+    n_truth = round(truth.duration_s * truth.fps)
+    if states and states[-1]["frame"] >= n_truth + 1:
+        raise ValueError(
+            f"{analyze_dir} has frames up to {states[-1]['frame']} but the scene in {truth_dir} has {n_truth}; "
+            "expected the analyze output of this scene's video.mp4"
+        )
+    timing = analyze_dir / "timing.json"
+    video = truth_dir / "video.mp4"
+    if not (timing.exists() and video.exists()):
+        return  # (older analyze output: no record of its video)
+    seen = json.loads(timing.read_text()).get("video") or {}
+    if seen.get("bytes") is not None and seen["bytes"] != video.stat().st_size:
+        raise ValueError(
+            f"{analyze_dir} analysed {seen.get('name')} of {seen['bytes']} bytes, not {video} "
+            f"({video.stat().st_size} bytes); expected the analyze output of this scene's video"
+        )
+
+
 def track_series(states: list[dict]) -> dict[int, tuple[np.ndarray, np.ndarray, np.ndarray]]:
     """Each track's reported times, road positions (T, 2) and speeds (km/h), in time order."""
     rows: dict[int, list[tuple[float, float, float, float]]] = defaultdict(list)
@@ -132,6 +152,7 @@ def score_scene(truth_dir: str | Path, analyze_dir: str | Path) -> SceneScore:
     truth = load_truth(truth_dir)
     states = _read_jsonl(analyze_dir / "states.jsonl")
     alerts = _read_jsonl(analyze_dir / "alerts.jsonl")
+    _check_same_video(truth_dir, analyze_dir, truth, states)
     sc = SceneScore(scene=truth_dir.name or truth.scene, duration_s=truth.duration_s)
     table = _truth_table(truth)
     by_id = {v.id: v for v in truth.vehicles}
@@ -520,6 +541,9 @@ def plots(scores: list[SceneScore], out_dir: str | Path) -> list[Path]:
 
 def scene_pairs(truth_root: Path, analyze_root: Path) -> list[tuple[Path, Path]]:
     """A scene folder and its analyze folder, or a suite: sub-folders matched by name."""
+    for what, path, cmd in (("truth", truth_root, "synth"), ("analyze", analyze_root, "analyze")):
+        if not path.is_dir():
+            raise ValueError(f"{what} folder {path} does not exist; expected a folder of `crashcast {cmd}` output")
     if (truth_root / "truth.json").exists():
         return [(truth_root, analyze_root)]
     pairs = []

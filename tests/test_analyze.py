@@ -80,3 +80,20 @@ def test_analyze_rejects_bad_input_clearly(tmp_path: Path, rear_end: tuple[Path,
     assert res.returncode == 2 and "--model" in res.stderr
     res = analyze(scene / "video.mp4", scene / "calibration.json", "--roi", "[[1,2]]")
     assert res.returncode == 2 and "polygon" in res.stderr
+
+
+def test_eval_refuses_an_analysis_of_another_video(tmp_path: Path, rear_end: tuple[Path, Path]) -> None:
+    scene, _ = rear_end
+    other = tmp_path / "other"
+    render_scene(make_scene("steady", seed=5, duration=3.0, width=960, height=540), other, progress=False)
+    out = tmp_path / "analyze"
+    res = _cli("analyze", str(other / "video.mp4"), "-c", str(other / "calibration.json"), "-o", str(out), "-q")
+    assert res.returncode == 0, res.stderr
+    assert json.loads((out / "timing.json").read_text())["video"] == {
+        "name": "video.mp4",
+        "bytes": (other / "video.mp4").stat().st_size,
+    }
+    res = _cli("eval", str(scene), str(out))
+    assert res.returncode == 2 and "expected the analyze output of this scene" in res.stderr, res.stderr
+    res = _cli("eval", str(tmp_path / "missing"), str(out))
+    assert res.returncode == 2 and "does not exist" in res.stderr, res.stderr
