@@ -39,6 +39,8 @@ IOU_MIN = 0.5
 CRASH_WINDOW_S = 5.0  # crash alerts within this of a true contact belong to it
 STOPPED_LATENCY_S = 5.0
 CRASH_TYPES = ("crash_predicted", "crash_detected")
+# A later estimate this close to the prediction is the prediction: the track had no fix in between.
+SAME_ESTIMATE_M = 1e-6
 
 
 @dataclass
@@ -119,7 +121,9 @@ def own_track_errors(
 ) -> tuple[float, float] | None:
     """Position (m) and speed (km/h) error of a prediction for time ``t`` against what track ``tid``
     itself reported at that time (within ``tol_s``), or None when it reported nothing then.
-    The speed prediction is the speed now (the paper's: constant speed over the horizon).
+    The speed prediction is the speed now (the paper's: constant speed over the horizon).  A track
+    with no fix between now and then (coasting, or not measurable) reports the prediction itself
+    then: such a pair is no test of the prediction and is left out too.
     """
     ts, xy, spd = series[tid]
     k = int(np.searchsorted(ts, t))
@@ -127,7 +131,10 @@ def own_track_errors(
     j = min(cand, key=lambda j: abs(ts[j] - t)) if cand else None
     if j is None or abs(ts[j] - t) > tol_s:
         return None
-    return float(np.linalg.norm(np.asarray(p, dtype=float) - xy[j])), abs(speed_kmh - float(spd[j]))
+    err = float(np.linalg.norm(np.asarray(p, dtype=float) - xy[j]))
+    if err < SAME_ESTIMATE_M:
+        return None  # no fix since the prediction: the track coasted, and reports that very prediction
+    return err, abs(speed_kmh - float(spd[j]))
 
 
 def _truth_table(truth: SceneTruth) -> dict[int, dict[int, int]]:

@@ -24,8 +24,8 @@ def test_a_prediction_is_scored_against_the_tracks_own_position_at_the_horizon()
     series = track_series(_states())
     t, h = 10 / 25.0, 0.12
     exact = [20.0 * (t + h), 3.5]
-    err = own_track_errors(series, 1, t + h, exact, 72.0, 0.02)
-    assert err == pytest.approx((0.0, 0.0), abs=1e-9)
+    near = [exact[0] + 0.01, 3.5]
+    assert own_track_errors(series, 1, t + h, near, 72.0, 0.02) == pytest.approx((0.01, 0.0), abs=1e-9)
     off = own_track_errors(series, 1, t + h, [exact[0] + 0.3, 3.5 + 0.4], 90.0, 0.02)
     assert off == pytest.approx((0.5, 18.0))
 
@@ -35,6 +35,13 @@ def test_no_score_where_the_track_reported_nothing_at_the_horizon() -> None:
     assert own_track_errors(series, 1, 49 / 25.0 + 0.24, [0.0, 0.0], 72.0, 0.02) is None  # the video ended
     assert own_track_errors(series, 2, 10 / 25.0 + 0.12, [5.0, 0.0], 0.0, 0.02) is None  # not yet there
     assert own_track_errors(series, 2, 45 / 25.0, [5.0, 0.1], 0.0, 0.02) == pytest.approx((0.1, 0.0))
+
+
+def test_a_track_that_reports_the_prediction_itself_is_no_test_of_it() -> None:
+    # Coasting (no fix since the prediction), the track's later position is that very prediction.
+    series = track_series(_states())
+    t, h = 10 / 25.0, 0.12
+    assert own_track_errors(series, 1, t + h, [20.0 * (t + h), 3.5], 72.0, 0.02) is None
 
 
 def test_series_are_in_time_order_whatever_the_file_order() -> None:
