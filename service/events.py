@@ -38,7 +38,7 @@ import numpy as np
 
 from service.danger import DangerAnalyzer, FrameMeasures
 from service.danger_config import DangerConfig
-from service.safety import CONFLICT_TYPES, KMH, VehicleBatch, conflict_type
+from service.safety import CONFLICT_TYPES, KMH, VehicleBatch, conflict_type, upper_triangle
 from service.schemas import Alert
 
 CLOSE_CALL_TYPES = ("close_following", "conflict", "crash_predicted", "crash_detected")
@@ -55,6 +55,24 @@ def _overlap_fraction(a: np.ndarray, b: np.ndarray) -> float:
     area, _ = cv2.intersectConvexConvex(a.astype(np.float32), b.astype(np.float32))
     smaller = min(abs(cv2.contourArea(a.astype(np.float32))), abs(cv2.contourArea(b.astype(np.float32))))
     return float(area) / smaller if smaller > 0 else 0.0
+
+
+def _std_within(cov: np.ndarray, limit: float) -> np.ndarray:
+    """``sqrt(eigvalsh(cov)[:, -1]) <= limit`` for symmetric 2x2 covariances (N, 2, 2), mostly without LAPACK.
+
+    The larger eigenvalue in closed form agrees with LAPACK's to a few ulps (a relative 1e-15),
+    so only values within a relative 1e-9 of the limit (or not finite) could compare otherwise:
+    those few, if any, are decided by eigvalsh itself.
+    """
+    a, b, d = cov[:, 0, 0], cov[:, 1, 0], cov[:, 1, 1]  # (eigvalsh reads the lower triangle)
+    h = 0.5 * (a - d)
+    with np.errstate(invalid="ignore"):  # (a covariance that is none gives NaN: decided below)
+        std = np.sqrt(0.5 * (a + d) + np.sqrt(h * h + b * b))
+    out = std <= limit
+    unsure = np.nonzero(~(np.abs(std - limit) > 1e-9 * abs(limit)))[0]
+    if len(unsure):
+        out[unsure] = np.sqrt(np.linalg.eigvalsh(cov[unsure])[:, -1]) <= limit
+    return out
 
 
 def _clip01(x: float) -> float:
@@ -306,6 +324,7 @@ class _Sustain:
     def __init__(self, grace: float) -> None:
         self.grace = grace
         self._on: dict[tuple, list[float]] = {}  # key -> [start, last]
+        self._pruned = -math.inf  # when `prune` last ran
 
     def update(self, key: tuple, t: float) -> float:
         """Mark ``key`` active at ``t``; returns how long it has been active."""
@@ -316,7 +335,17 @@ class _Sustain:
         rec[1] = t
         return t - rec[0]
 
+    PRUNE_PERIOD_S = 1.0
+
     def prune(self, t: float) -> None:
+        """Forget timers lapsed for longer than ``grace``, at most once every PRUNE_PERIOD_S.
+
+        Forgetting only saves memory: `update` restarts a lapsed timer whether it is still kept or
+        not, so pruning now and then (not on every frame, which cost a dict per frame) changes nothing.
+        """
+        if t - self._pruned < self.PRUNE_PERIOD_S:
+            return
+        self._pruned = t
         self._on = {k: v for k, v in self._on.items() if t - v[1] <= self.grace}
 
 
@@ -340,6 +369,7 @@ class EventEngine:
         self._records: dict[str, ConflictRecord] = {}
         self._timers = _Sustain(self.cfg.grace_s)
         self._t_last = -math.inf
+        self._n_now = 0  # vehicles in the frame being stepped
 
     # ---------------------------------------------------------------------------- public API
 
@@ -361,6 +391,7 @@ class EventEngine:
         speed = batch.speed
         valid = batch.n_obs >= cfg.min_obs
         self._remember(t, batch)
+        self._n_now = n
         pm = measures.pairs
 
         if n >= 2:
@@ -372,8 +403,9 @@ class EventEngine:
             # DRAC is a car-following measure (the follower's braking to match the leader); between
             # vehicles on other courses it mostly measures how far a constant velocity is extrapolated.
             following = pm.angle < cfg.rear_end_max_deg
-            hit = gate & ((pm.ttc <= cfg.ttc_s) | (following & (np.nan_to_num(pm.drac, nan=0.0) >= cfg.drac_mps2)))
-            for i, j in zip(*(k.tolist() for k in np.nonzero(np.triu(hit, k=1))), strict=True):
+            # (NaN DRAC compares False, as zero does against the positive drac_mps2: no nan_to_num needed)
+            hit = gate & upper_triangle(n) & ((pm.ttc <= cfg.ttc_s) | (following & (pm.drac >= cfg.drac_mps2)))
+            for i, j in zip(*(k.tolist() for k in np.nonzero(hit)), strict=True):
                 if pm.angle[i, j] >= cfg.opposite_min_deg and not self._paths_meet(batch, i, j):
                     continue  # oncoming traffic passing in its own lane
                 key = ("conflict", *sorted((int(ids[i]), int(ids[j]))))
@@ -384,10 +416,10 @@ class EventEngine:
             mature = batch.n_obs >= cfg.contact_min_obs
             if batch.pred_cov.shape[1]:
                 # Far away (a pixel is metres of road) or coasting, a footprint may touch another by chance.
-                mature &= np.sqrt(np.linalg.eigvalsh(batch.pred_cov[:, 0])[:, -1]) <= cfg.contact_max_pos_std_m
+                mature &= _std_within(batch.pred_cov[:, 0], cfg.contact_max_pos_std_m)
             # (after the conflicts: their records may have made some gaps exact)
-            touch = gate & mature[:, None] & mature[None, :] & (pm.gap <= cfg.contact_gap_m)
-            for i, j in zip(*(k.tolist() for k in np.nonzero(np.triu(touch, k=1))), strict=True):
+            touch = gate & upper_triangle(n) & mature[:, None] & mature[None, :] & (pm.gap <= cfg.contact_gap_m)
+            for i, j in zip(*(k.tolist() for k in np.nonzero(touch)), strict=True):
                 if pm.angle[i, j] >= cfg.opposite_min_deg and not self._paths_meet(batch, i, j):
                     continue  # oncoming vehicles whose outlines merged in the image as they passed
                 pair = tuple(sorted((int(ids[i]), int(ids[j]))))
@@ -672,11 +704,24 @@ class EventEngine:
         lead = pm.leader
         has = np.nonzero(lead >= 0)[0]
         hw_all = pm.headway[has, lead[has]]
-        close = has[valid[has] & valid[lead[has]] & (hw_all < cfg.headway_s)]
-        for i in close.tolist():
-            j = int(lead[i])
-            hw = pm.headway[i, j]
-            key = ("close_following", int(batch.ids[i]), int(batch.ids[j]))
+        near = valid[has] & valid[lead[has]] & (hw_all < cfg.headway_s)
+        if not near.any():
+            return
+        close, hws = has[near], hw_all[near]
+        # Every close pair's numbers at once, as Python numbers (the values the per-pair numpy
+        # scalars had): ids, headways and the pairs' mid-points (`_mid`, elementwise the same).
+        mids = (0.5 * (batch.pos[close] + batch.pos[lead[close]])).tolist()
+        rows = zip(
+            close.tolist(),
+            lead[close].tolist(),
+            batch.ids[close].tolist(),
+            batch.ids[lead[close]].tolist(),
+            hws.tolist(),
+            mids,
+            strict=True,
+        )
+        for i, j, vi, vj, hw, mid in rows:
+            key = ("close_following", vi, vj)
             if self._timers.update(key, t) < cfg.close_following_sustain_s:
                 continue
             sev = 1.0 - hw / cfg.headway_s
@@ -685,7 +730,7 @@ class EventEngine:
                 # (leader pairs' gaps are exact already: building these later changes nothing in pm)
                 return {**self._pair_dict(batch, pm, i, j), "headway_s": float(hw)}
 
-            self._emit(out, key, "close_following", key[1:], frame, t, sev, self._mid(batch, i, j), measures)
+            self._emit(out, key, "close_following", key[1:], frame, t, sev, (mid[0], mid[1]), measures)
 
     def _crash_predicted(self, out, frame, t, batch, pm, measures: FrameMeasures, index, valid) -> None:
         cfg = self.cfg
@@ -785,6 +830,8 @@ class EventEngine:
             excess = len(self._records) - self.MAX_RECORDS
             for k in sorted(self._records, key=lambda k: self._records[k].t_end)[:excess]:
                 del self._records[k]
+        if len(self._vehicles) == self._n_now:
+            return  # every vehicle remembered is in this frame (seen now): none to forget
         old = [k for k, v in self._vehicles.items() if t - v.last_seen > cfg.incident_close_s]
         for k in old:
             del self._vehicles[k]

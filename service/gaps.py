@@ -99,23 +99,37 @@ def pair_gaps(q1: np.ndarray, q2: np.ndarray) -> np.ndarray:
     if q1.shape != q2.shape or q1.ndim != 3 or q1.shape[1:] != (4, 2):
         raise ValueError(f"pair_gaps: expected two (P, 4, 2) arrays of quadrangles, got {q1.shape} and {q2.shape}")
 
-    def vertex_edge2(v: np.ndarray, q: np.ndarray) -> np.ndarray:
-        a = q[:, None, :, :]  # (P, 1, 4 edges, 2)
-        ab = q[:, _NEXT][:, None] - a
-        d = v[:, :, None, :] - a  # (P, 4 vertices, 4 edges, 2)
-        len2 = (ab**2).sum(axis=-1)
-        t = np.clip((d * ab).sum(axis=-1) / np.where(len2 > 0, len2, 1.0), 0.0, 1.0)
-        r = d - t[..., None] * ab
-        return (r**2).sum(axis=-1).min(axis=(1, 2))
-
     # Both directions (q1's vertices to q2's edges and back) in one batch: the rows are independent.
-    both = vertex_edge2(np.concatenate([q1, q2]), np.concatenate([q2, q1]))
-    out = np.sqrt(np.minimum(both[: len(q1)], both[len(q1) :]))
-    lo1, hi1, lo2, hi2 = q1.min(axis=1), q1.max(axis=1), q2.min(axis=1), q2.max(axis=1)
-    box = np.nonzero(np.all((lo1 <= hi2) & (lo2 <= hi1), axis=1))[0]
+    qq = np.concatenate([q1, q2])
+    both = _vertex_edge2(qq, np.concatenate([q2, q1]))
+    p = len(q1)
+    out = np.sqrt(np.minimum(both[:p], both[p:]))
+    lo, hi = qq.min(axis=1), qq.max(axis=1)  # boxes of q1 (first p rows) and q2
+    lo1, hi1, lo2, hi2 = lo[:p], hi[:p], lo[p:], hi[p:]
+    box = np.nonzero(
+        (lo1[:, 0] <= hi2[:, 0]) & (lo2[:, 0] <= hi1[:, 0]) & (lo1[:, 1] <= hi2[:, 1]) & (lo2[:, 1] <= hi1[:, 1])
+    )[0]
     if len(box):
         out[box[_touching(q1[box], q2[box])]] = 0.0
     return out
+
+
+def _vertex_edge2(v: np.ndarray, q: np.ndarray) -> np.ndarray:
+    """Smallest squared distance from the 4 vertices of v[p] to the 4 edges of q[p] (P, 4, 2) -> (P,).
+
+    On x and y apart, [P, vertex, edge]: the products and sums of the 2-vector formulation
+    (d·ab / |ab|², clipped, then |d - t·ab|²) in the same order, without reducing length-2 axes.
+    """
+    ax, ay = q[:, :, 0], q[:, :, 1]  # edge starts (P, 4)
+    abx, aby = ax[:, _NEXT] - ax, ay[:, _NEXT] - ay
+    len2 = abx * abx + aby * aby
+    len2 = np.where(len2 > 0, len2, 1.0)[:, None, :]  # a point edge: t = 0
+    abx, aby = abx[:, None, :], aby[:, None, :]
+    dx = v[:, :, 0, None] - ax[:, None, :]  # (P, 4 vertices, 4 edges)
+    dy = v[:, :, 1, None] - ay[:, None, :]
+    t = np.minimum(np.maximum((dx * abx + dy * aby) / len2, 0.0), 1.0)
+    rx, ry = dx - t * abx, dy - t * aby
+    return (rx * rx + ry * ry).min(axis=(1, 2))
 
 
 def quad_distance(q1: np.ndarray, q2: np.ndarray) -> np.ndarray:

@@ -248,14 +248,36 @@ def headings(batch: VehicleBatch, min_speed_mps: float = 0.5) -> np.ndarray:
     n = len(batch)
     if n == 0:
         return np.zeros((0, 2))
-    fp = batch.footprint
+    fp, vel = batch.footprint, batch.vel
+    # Norms as the root of the two squares: the sum np.linalg.norm computes, without its per-call
+    # cost (most of the time on a few vehicles).  Roots, not squares, are compared: distinct
+    # squares may share a root, and ties must go as before.
     e1, e2 = fp[:, 1] - fp[:, 0], fp[:, 2] - fp[:, 1]
-    long_axis = np.where((np.linalg.norm(e1, axis=1) >= np.linalg.norm(e2, axis=1))[:, None], e1, e2)
-    long_axis = long_axis * np.where(long_axis[:, :1] < 0, -1.0, 1.0)
-    sp = np.linalg.norm(batch.vel, axis=1)
-    d = np.where((sp >= min_speed_mps)[:, None], batch.vel, long_axis)
-    norm = np.linalg.norm(d, axis=1, keepdims=True)
+    long_axis = np.where((np.sqrt(_sq2(e1)) >= np.sqrt(_sq2(e2)))[:, None], e1, e2)
+    long_axis = np.where(long_axis[:, :1] < 0, -long_axis, long_axis)
+    d = np.where((np.sqrt(_sq2(vel)) >= min_speed_mps)[:, None], vel, long_axis)
+    norm = np.sqrt(_sq2(d))[:, None]
     return d / np.where(norm > 0, norm, 1.0)
+
+
+def _sq2(v: np.ndarray) -> np.ndarray:
+    """Squared length of each row of (N, 2) vectors."""
+    x, y = v[:, 0], v[:, 1]
+    return x * x + y * y
+
+
+_UPPER: dict[int, np.ndarray] = {}
+
+
+def upper_triangle(n: int) -> np.ndarray:
+    """Read-only (n, n) mask of the pairs i < j: ``x & upper_triangle(n)`` is ``np.triu(x, k=1)``, much cheaper."""
+    m = _UPPER.get(n)
+    if m is None:
+        m = np.triu(np.ones((n, n), dtype=bool), k=1)
+        m.flags.writeable = False
+        if n <= 512:  # (the sizes of a camera's frames: a few masks, kept)
+            _UPPER[n] = m
+    return m
 
 
 def angle_between(h1: np.ndarray, h2: np.ndarray) -> np.ndarray:
@@ -277,11 +299,15 @@ def _cross2(a: np.ndarray, b: np.ndarray) -> np.ndarray:
 
 def _ray_hits(verts: np.ndarray, w: np.ndarray, poly: np.ndarray) -> np.ndarray:
     """Earliest t >= 0 at which points ``verts + t·w`` (P, 4, 2) cross an edge of ``poly`` (P, 4, 2); inf if never."""
+    return _ray_hits_xy(verts, w[:, 0:1], w[:, 1:2], poly)
+
+
+def _ray_hits_xy(verts: np.ndarray, wx: np.ndarray, wy: np.ndarray, poly: np.ndarray) -> np.ndarray:
+    """`_ray_hits` with the motions' components apart, (P, 1) each (no (P, 2) array to build)."""
     # On x and y components apart ([P, vertex, edge] where both appear): the same products as the
     # 2-vectors' cross products, without slicing 4-D arrays.
     ax, ay = poly[:, :, 0], poly[:, :, 1]  # edge starts (P, 4)
     ex, ey = ax[:, _NEXT4] - ax, ay[:, _NEXT4] - ay  # edge vectors
-    wx, wy = w[:, 0:1], w[:, 1:2]
     denom = (wx * ey - wy * ex)[:, None, :]  # (P, 1, 4 edges)
     apx = ax[:, None, :] - verts[:, :, 0, None]  # (P, 4 verts, 4 edges)
     apy = ay[:, None, :] - verts[:, :, 1, None]
@@ -293,6 +319,7 @@ def _ray_hits(verts: np.ndarray, w: np.ndarray, poly: np.ndarray) -> np.ndarray:
 
 
 _NEXT4 = [1, 2, 3, 0]  # each corner's successor: edge k runs from corner k to _NEXT4[k]
+_LEFT = np.array([-1.0, 1.0])  # (y, x) * _LEFT: a heading turned a quarter to the left
 
 
 def swept_ttc(footprints: np.ndarray, vel: np.ndarray, gap: np.ndarray, cfg: DangerConfig | None = None) -> np.ndarray:
@@ -303,14 +330,15 @@ def swept_ttc(footprints: np.ndarray, vel: np.ndarray, gap: np.ndarray, cfg: Dan
     Pairs already in contact get 0 when their centres approach and inf otherwise; pairs that do
     not close, or would meet only after ``ttc_horizon_s``, get inf.
     """
-    cfg = cfg or DangerConfig()
     fp = np.asarray(footprints, dtype=np.float64)
-    v = np.asarray(vel, dtype=np.float64)
+    return _swept_ttc(fp, np.asarray(vel, dtype=np.float64), np.asarray(gap, dtype=np.float64), cfg or DangerConfig())
+
+
+def _swept_ttc(fp: np.ndarray, v: np.ndarray, g: np.ndarray, cfg: DangerConfig) -> np.ndarray:
     n = len(fp)
     out = np.full((n, n), np.inf)
     if n < 2:
         return out
-    g = np.asarray(gap, dtype=np.float64)
     # The pre-tests on dense (N, N) tables, [i, j] for j relative to i (the same numbers as on the
     # list of pairs i < j, cheaper to build than gathered); only the upper triangle is used.
     vx, vy = v[:, 0], v[:, 1]
@@ -321,39 +349,41 @@ def swept_ttc(footprints: np.ndarray, vel: np.ndarray, gap: np.ndarray, cfg: Dan
     # changes, so the footprints' extents projected on its normal must overlap (a separating axis).
     ctr = _centres(fp)
     rel = fp - ctr[:, None, :]  # corners about the centre
-    rad = np.sqrt((rel**2).sum(axis=2).max(axis=1))
-    dx, dy = ctr[None, :, 0] - ctr[:, None, 0], ctr[None, :, 1] - ctr[:, None, 1]
-    along = dx * wx + dy * wy
-    quick = (wn > cfg.min_closing_mps) & (g <= wn * cfg.ttc_horizon_s) & (g > 0)
-    quick &= (along < 0) | (dx**2 + dy**2 <= (rad[:, None] + rad[None, :]) ** 2)
-    qi, qj = np.nonzero(np.triu(quick, k=1))
+    rx, ry = rel[:, :, 0], rel[:, :, 1]
+    rad = np.sqrt((rx * rx + ry * ry).max(axis=1))
+    cx, cy = ctr[:, 0], ctr[:, 1]
+    dx, dy = cx[None, :] - cx[:, None], cy[None, :] - cy[:, None]
+    upper = upper_triangle(n)
+    quick = (wn > cfg.min_closing_mps) & (g <= wn * cfg.ttc_horizon_s) & (g > 0) & upper
+    quick &= (dx * wx + dy * wy < 0) | (dx * dx + dy * dy <= (rad[:, None] + rad[None, :]) ** 2)
+    qi, qj = np.nonzero(quick)
     if len(qi):
-        qw, qd = wn[qi, qj], np.stack([dx[qi, qj], dy[qi, qj]], axis=1)
-        nx, ny = -wy[qi, qj] / qw, wx[qi, qj] / qw
-        ri, rj = rel[qi], rel[qj]
-        ext_i = np.abs(ri[:, :, 0] * nx[:, None] + ri[:, :, 1] * ny[:, None]).max(axis=1)
-        ext_j = np.abs(rj[:, :, 0] * nx[:, None] + rj[:, :, 1] * ny[:, None]).max(axis=1)
-        cand = np.abs(qd[:, 0] * nx + qd[:, 1] * ny) <= ext_i + ext_j + 1e-9
+        qw, qwx, qwy = wn[qi, qj], wx[qi, qj], wy[qi, qj]
+        nx, ny = (-qwy / qw)[:, None], (qwx / qw)[:, None]
+        ext_i = np.abs(rx[qi] * nx + ry[qi] * ny).max(axis=1)
+        ext_j = np.abs(rx[qj] * nx + ry[qj] * ny).max(axis=1)
+        cand = np.abs(dx[qi, qj] * nx[:, 0] + dy[qi, qj] * ny[:, 0]) <= ext_i + ext_j + 1e-9
         ci, cj = qi[cand], qj[cand]
         if len(ci):
-            cw = np.stack([wx[ci, cj], wy[ci, cj]], axis=1)
+            cwx, cwy = qwx[cand, None], qwy[cand, None]
             # j's corners against i's edges, then i's against j's: one batch, rows independent.
             a, b = np.concatenate([cj, ci]), np.concatenate([ci, cj])
-            t12 = _ray_hits(fp[a], np.concatenate([cw, -cw]), fp[b])
+            t12 = _ray_hits_xy(fp[a], np.concatenate([cwx, -cwx]), np.concatenate([cwy, -cwy]), fp[b])
             tt = np.minimum(t12[: len(ci)], t12[len(ci) :])
             out[ci, cj] = out[cj, ci] = np.where(tt <= cfg.ttc_horizon_s, tt, np.inf)
     # In contact already: collision course only if the centres still approach.
-    ti, tj = np.nonzero(np.triu(g <= 0, k=1))
+    ti, tj = np.nonzero((g <= 0) & upper)
     if len(ti):
-        rel = np.stack([dx[ti, tj], dy[ti, tj]], axis=1)
-        w = np.stack([wx[ti, tj], wy[ti, tj]], axis=1)
-        approach = np.einsum("pk,pk->p", rel, w) < -cfg.min_closing_mps * np.linalg.norm(rel, axis=1)
+        px, py, qx, qy = dx[ti, tj], dy[ti, tj], wx[ti, tj], wy[ti, tj]
+        approach = px * qx + py * qy < -cfg.min_closing_mps * np.sqrt(px * px + py * py)
         out[ti, tj] = out[tj, ti] = np.where(approach, 0.0, np.inf)
     return out
 
 
 def _centres(fp: np.ndarray) -> np.ndarray:
-    return fp.mean(axis=1)
+    # The corners' sum in their order, then / 4 (a power of two, so * 0.25 is the same): mean's
+    # numbers without its overhead.
+    return (fp[:, 0] + fp[:, 1] + fp[:, 2] + fp[:, 3]) * 0.25
 
 
 def time_headway(
@@ -373,7 +403,7 @@ def time_headway(
     if n < 2:
         return hw, leader
     d = heading  # (N, 2)
-    nrm = np.stack([-d[:, 1], d[:, 0]], axis=1)
+    nrm = d[:, ::-1] * _LEFT  # (-d_y, d_x), in one operation
     fp = batch.footprint
     # projections of every footprint (j) on every vehicle's axes (i): (N_i, N_j, 4)
     # (N_j·4, 2) @ (2, N_i) -> (N_j, 4, N_i): one matmul instead of an einsum
@@ -427,7 +457,7 @@ def near_gaps(footprints: np.ndarray, near_m: float = NEAR_GAP_M) -> tuple[np.nd
         gap += d
     np.sqrt(gap, out=gap)
     exact = gap <= near_m
-    i, j = np.nonzero(np.triu(exact, k=1))
+    i, j = np.nonzero(exact & upper_triangle(n))
     _set_exact_gaps(gap, exact, fp, i, j)
     np.fill_diagonal(gap, 0.0)
     return gap, exact
@@ -462,18 +492,23 @@ def pair_measures(batch: VehicleBatch, cfg: DangerConfig | None = None, gaps: np
     with np.errstate(divide="ignore", invalid="ignore"):
         closing = np.where(dist > 0, -(dpx * dvx + dpy * dvy) / dist, 0.0)
     head = headings(batch)
-    angle = np.degrees(np.arccos(np.clip(head @ head.T, -1.0, 1.0)))
+    # (np.minimum/np.maximum: np.clip's numbers, without its wrapper's cost)
+    angle = np.degrees(np.arccos(np.minimum(np.maximum(head @ head.T, -1.0), 1.0)))
     hw, leader = time_headway(batch, head, cfg)
+    finite = np.isfinite(ttc)
     if exact is not None:
         # DRAC and the conflict records need the pairs on a collision course exactly, and close
         # following reports each vehicle's gap to its leader every frame: both sets in one batch.
-        ci, cj = np.nonzero(np.triu(np.isfinite(ttc) & ~exact, k=1))
+        ci, cj = np.nonzero(finite & ~exact & upper_triangle(n))
         f = np.nonzero(leader >= 0)[0]
-        f = f[~(exact[f, leader[f]] | np.isfinite(ttc[f, leader[f]]))]  # not exact yet, nor in the first set
-        _set_exact_gaps(gap, exact, batch.footprint, np.concatenate([ci, f]), np.concatenate([cj, leader[f]]))
+        if len(f):
+            f = f[~(exact[f, leader[f]] | finite[f, leader[f]])]  # not exact yet, nor in the first set
+        if len(f):
+            ci, cj = np.concatenate([ci, f]), np.concatenate([cj, leader[f]])
+        _set_exact_gaps(gap, exact, batch.footprint, ci, cj)
     with np.errstate(divide="ignore", invalid="ignore"):
         # DRAC = v_c² / (2 gap) with v_c = gap / TTC the mean closing speed until contact.
-        drac = np.where(np.isfinite(ttc) & (ttc > 0), gap / (2.0 * ttc**2), np.nan)
+        drac = np.where(finite & (ttc > 0), gap / (2.0 * ttc**2), np.nan)
     return PairMeasures(
         gap=gap,
         ttc=ttc,
@@ -593,7 +628,7 @@ class PetTracker:
             return
         cur_lo = self._i0
         cur_hi = self._i0 + np.array(self._t.shape[::-1]) - 1
-        if self._t.size and np.all(lo >= cur_lo) and np.all(hi <= cur_hi):
+        if self._t.size and _covers(cur_lo, cur_hi, lo, hi):
             return
         new_lo = np.minimum(lo - self.MARGIN, cur_lo) if self._t.size else lo - self.MARGIN
         new_hi = np.maximum(hi + self.MARGIN, cur_hi) if self._t.size else hi + self.MARGIN
@@ -612,23 +647,31 @@ class PetTracker:
         if len(owner) == 0:
             return []
         self._ensure(np.array([ix.min(), iy.min()]), np.array([ix.max(), iy.max()]))
+        rows, cols = self._t.shape
         c = ix - self._i0[0]
         r = iy - self._i0[1]
-        keep = (r >= 0) & (r < self._t.shape[0]) & (c >= 0) & (c < self._t.shape[1])
-        owner, r, c = owner[keep], r[keep], c[keep]
+        if self._fixed:  # (a grown grid covers every cell of the frame: `_ensure` made it so)
+            keep = (r >= 0) & (r < rows) & (c >= 0) & (c < cols)
+            owner, r, c = owner[keep], r[keep], c[keep]
+        # Flat cell indices into the grids' flat views: one index for the six reads and writes
+        # instead of the (row, column) pair worked out again by each.
+        cell = r * cols + c
+        t_flat, id_flat, h_flat = self._t.reshape(-1), self._id.reshape(-1), self._h.reshape(-1, 2)
         vid = batch.ids[owner]
         # Read every cell's previous occupant before writing this frame's (simultaneous occupancy is
         # contact, which the gaps report; it is not an encroachment).
-        prev_t, prev_id, prev_h = self._t[r, c], self._id[r, c], self._h[r, c]
-        dt = t - prev_t
+        prev_id = id_flat[cell]
+        dt = t - t_flat[cell]
         ok = (prev_id >= 0) & (prev_id != vid) & (dt > 0) & (dt <= cfg.pet_window_s)
-        self._t[r, c] = t
-        self._id[r, c] = vid
-        self._h[r, c] = head[owner].astype(np.float32)  # cast first: a casting scatter is the slow one
-        if not np.any(ok):
+        hit = np.nonzero(ok)[0]
+        ph = h_flat[cell[hit]]  # the headings only where they are needed, still before the writes
+        t_flat[cell] = t
+        id_flat[cell] = vid
+        h_flat[cell] = head[owner].astype(np.float32)  # cast first: a casting scatter is the slow one
+        if len(hit) == 0:
             return []
-        pid, sid, dt, o = prev_id[ok], vid[ok], dt[ok], owner[ok]
-        ph, rr, cc = prev_h[ok], r[ok], c[ok]
+        pid, sid, dt, o = prev_id[hit], vid[hit], dt[hit], owner[hit]
+        rr, cc = r[hit], c[hit]
         order = np.lexsort((dt, sid, pid))  # by pair, then shortest PET first
         pid, sid = pid[order], sid[order]
         first = np.ones(len(order), dtype=bool)
@@ -637,7 +680,22 @@ class PetTracker:
         ang = angle_between(ph[sel].astype(np.float64), head[o[sel]])
         x = (cc[sel] + self._i0[0] + 0.5) * cfg.pet_cell_m
         y = (rr[sel] + self._i0[1] + 0.5) * cfg.pet_cell_m
+        # Python numbers first (tolist): the same values as int()/float() of each numpy scalar, cheaper.
         return [
-            PetEvent(int(a), int(b), float(p), float(g), (float(xx), float(yy)))
-            for a, b, p, g, xx, yy in zip(pid[first], sid[first], dt[sel], ang, x, y, strict=True)
+            PetEvent(a, b, p, g, (xx, yy))
+            for a, b, p, g, xx, yy in zip(
+                pid[first].tolist(),
+                sid[first].tolist(),
+                dt[sel].tolist(),
+                ang.tolist(),
+                x.tolist(),
+                y.tolist(),
+                strict=True,
+            )
         ]
+
+
+def _covers(cur_lo: np.ndarray, cur_hi: np.ndarray, lo: np.ndarray, hi: np.ndarray) -> bool:
+    """Whether the cell range [cur_lo, cur_hi] (ix, iy) holds [lo, hi]: on Python ints (2 numbers each)."""
+    (a, b), (c, d), (e, f), (g, h) = cur_lo.tolist(), cur_hi.tolist(), lo.tolist(), hi.tolist()
+    return a <= e and b <= f and g <= c and h <= d
