@@ -351,11 +351,10 @@ def _atlas(
 
     ``win`` holds M windows, each in one of ``n_groups`` groups.  Returns the flat danger atlas, each
     group's canvas (lattice lo ix, iy, width, height) and its start in the atlas.  A group's canvas
-    covers all of its windows; its members are added to it one at a time (`_add_occupant`), the
-    i-th members of every group at once.  Most groups are two vehicles, though, and danger needs two
-    occupants: with ``overlap_only`` such a group's canvas is the intersection of its two windows
-    (elsewhere the danger is 0), and its danger is the product there, to the bit what adding the two
-    members gives.
+    covers all of its windows; its members are added to it one at a time (`_add_general`).  Most
+    groups are two vehicles, though, and danger needs two occupants: with ``overlap_only`` such a
+    group's canvas is the intersection of its two windows (elsewhere the danger is 0), and its danger
+    is the product there, to the bit what adding the two members gives.
     """
     m = len(win.i0)
     i0 = win.i0
@@ -383,47 +382,7 @@ def _atlas(
     if not np.any(general):
         danger = np.zeros(total)
     else:
-        # The general groups' members are added to their canvases in the atlas itself (the pairs'
-        # canvases, also there, are overwritten below), rank by rank: a window's rank is its place
-        # in its group, and within one rank every group has one window, so its cells are distinct.
-        gk = np.nonzero(general)[0]
-        order = np.argsort(group[gk], kind="stable")
-        g_sorted = group[gk][order]
-        first = np.concatenate([[0], np.nonzero(np.diff(g_sorted))[0] + 1])
-        rank = np.empty(len(gk), dtype=np.int64)
-        rank[order] = np.arange(len(gk)) - np.repeat(first, np.diff(np.concatenate([first, [len(gk)]])))
-        shapes = win.rows[gk] * (1 << 32) + win.cols[gk]
-        p_none, p_one, p_two = np.ones(total), np.zeros(total), np.zeros(total)
-        last = int(rank.max())
-        for r in range(last + 1):
-            in_rank = rank == r
-            for shape in np.unique(shapes[in_rank]).tolist():  # one pass per window size (usually one)
-                k = gk[in_rank & (shapes == shape)]
-                rows, cols = int(win.rows[k[0]]), int(win.cols[k[0]])
-                g = group[k]
-                off = i0[k] - lo[g]
-                w = wh[g, 0]
-                rr = np.arange(rows)[None, :, None]
-                cc = np.arange(cols)[None, None, :]
-                idx = (
-                    start[g][:, None, None]
-                    + (off[:, 1, None, None] + rr) * w[:, None, None]
-                    + off[:, 0, None, None]
-                    + cc
-                ).ravel()
-                # one size: whole windows, a block copy each; else gathered from the flat store
-                if win.p3 is not None:
-                    pr = win.p3[k].ravel()
-                else:
-                    pr = win.values[(win.base[k][:, None, None] + rr * cols + cc).ravel()]
-                live = pr > 0  # an empty cell of a window changes no probability
-                idx, pr = idx[live], pr[live]
-                if r == 0:  # `_add_occupant` on (1, 0, 0), to the bit
-                    p_none[idx], p_one[idx] = 1.0 - pr, pr
-                elif r == last:  # only P(two or more) is read after the last
-                    p_two[idx] += p_one[idx] * pr
-                else:
-                    p_none[idx], p_one[idx], p_two[idx] = _add_occupant(p_none[idx], p_one[idx], p_two[idx], pr)
+        p_two = _add_general(win, group, np.nonzero(general)[0], lo, wh, start, total)
         danger = np.minimum(p_two, 1.0, out=p_two)
     if len(pair_g):
         # Only the cells of each pair's canvas, row-major: a rectangle of each of its two windows, and
@@ -440,6 +399,37 @@ def _atlas(
             )
     canvas = np.concatenate([lo, wh], axis=1)
     return danger, canvas, start
+
+
+def _add_general(
+    win: _Windows, group: np.ndarray, gk: np.ndarray, lo: np.ndarray, wh: np.ndarray, start: np.ndarray, total: int
+) -> np.ndarray:
+    """P(two or more) on the atlas (flat, ``total`` cells) from the windows ``gk`` of the general groups.
+
+    Each window is added (`_add_occupant`) on its rectangle of its group's canvas, the members of a
+    group in window order; the groups' canvases are disjoint.  Whole windows are added, empty cells
+    too: they change no probability (x * 1 and x + 0 are exact).  (Gathering every group's i-th
+    member into one fancy-indexed pass, as this once did, cost more even for 90 windows in three groups.)
+    """
+    p_none, p_one, p_two = np.ones(total), np.zeros(total), np.zeros(total)
+    order = gk[np.argsort(group[gk], kind="stable")]
+    g_of = group[order].tolist()
+    first = [True] + [a != b for a, b in zip(g_of[:-1], g_of[1:], strict=True)]
+    for k, g, new_group in zip(order.tolist(), g_of, first, strict=True):
+        w, h = int(wh[g, 0]), int(wh[g, 1])
+        s0 = int(start[g])
+        y0, x0 = int(win.i0[k, 1] - lo[g, 1]), int(win.i0[k, 0] - lo[g, 0])
+        rows, cols = int(win.rows[k]), int(win.cols[k])
+        pr = win.window(k)
+        cells = (slice(y0, y0 + rows), slice(x0, x0 + cols))
+        none = p_none[s0 : s0 + w * h].reshape(h, w)[cells]
+        one = p_one[s0 : s0 + w * h].reshape(h, w)[cells]
+        two = p_two[s0 : s0 + w * h].reshape(h, w)[cells]
+        if new_group:  # `_add_occupant` on (1, 0, 0), to the bit
+            none[...], one[...] = 1.0 - pr, pr
+        else:
+            none[...], one[...], two[...] = _add_occupant(none, one, two, pr)
+    return p_two
 
 
 def danger_map(batch: VehicleBatch, cfg: DangerConfig | None = None, keep_grid: bool = False) -> DangerMapResult:
