@@ -456,6 +456,14 @@ def _kf_step(
     return xn, Pn, xp, Pp, loglik, d2_raw
 
 
+def _check_horizons(horizons: Sequence[float] | np.ndarray) -> np.ndarray:
+    """Prediction horizons (H,) s, checked finite and >= 0 (one at a time: a few numbers, numpy's per-call cost)."""
+    h = np.asarray(horizons, dtype=float).reshape(-1)
+    if h.size == 0 or not all(math.isfinite(v) and v >= 0 for v in h.tolist()):
+        raise ValueError(f"RoadKinematics.predict: horizons must be finite seconds >= 0, got {horizons!r}")
+    return h
+
+
 def _smooth_noise_gains(delta_eff: np.ndarray, dt: np.ndarray) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
     """Closed-form noise gains of the paper's smoother for white position noise of unit variance.
 
@@ -603,11 +611,30 @@ class RoadKinematics:
         ``t_now`` is the time of the latest update; a vehicle last seen earlier (coasting) is
         predicted over the longer interval from its own last observation.
         """
-        h = np.asarray(horizons, dtype=float).reshape(-1)
-        if h.size == 0 or not np.isfinite(h).all() or (h < 0).any():
-            raise ValueError(f"RoadKinematics.predict: horizons must be finite seconds >= 0, got {horizons!r}")
+        h = _check_horizons(horizons)
         ids_a = self._last_ids if ids is None else self._check_ids(ids)
-        slots = self._lookup(ids_a)
+        return self._predict_slots(h, self._lookup(ids_a))
+
+    def _kept_slots(self, ids: np.ndarray, min_obs: int) -> tuple[np.ndarray, np.ndarray]:
+        """Slots (N,) of the known vehicles ``ids`` (N,) int64 and which of them have at least ``min_obs`` fixes."""
+        slots = self._lookup(ids)
+        return slots, self._n[slots] >= min_obs
+
+    def _frame_motion(self, slots: np.ndarray, horizons: np.ndarray) -> tuple[np.ndarray, ...]:
+        """Velocity, acceleration, speed, fixes since the last jump and ``predict(horizons)`` of ``slots``.
+
+        What a frame's `VehicleBatch` takes: the numbers of `state` and `predict`, without a second
+        id lookup and without the state's other (copied) fields.
+        """
+        mean, cov = self._predict_slots(_check_horizons(horizons), slots)
+        x = self._x[slots]
+        vel = x[:, 2:4].copy()
+        acc = x[:, 4:6].copy() if self._S == 6 else np.zeros_like(vel)
+        speed = np.hypot(vel[:, 0], vel[:, 1])
+        return vel, acc, speed, self._n[slots] - self._n_at_jump[slots], mean, cov
+
+    def _predict_slots(self, h: np.ndarray, slots: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+        """`predict` of checked horizons h (H,) for the vehicles in ``slots``."""
         n, nh = slots.size, h.size
         if n == 0:
             return np.zeros((0, nh, 2)), np.zeros((0, nh, 2, 2))
@@ -623,7 +650,7 @@ class RoadKinematics:
         xj = self._xm[slots].swapaxes(0, 1)
         Pj = self._Pm[slots].swapaxes(0, 1)
         mu = self._mu[slots]
-        if np.any(first):
+        if first.any():
             xj = np.where(first[None, :, None], self._x[slots][None], xj)
             Pj = np.where(first[None, :, None, None], self._P[slots][None], Pj)
             mu = np.where(first[:, None], np.array([1.0, 0.0]), mu)
@@ -658,9 +685,12 @@ class RoadKinematics:
             hh = np.arange(nh)
             cov = G[:, :, hh, :, hh, :].transpose(1, 2, 0, 3, 4)  # same horizon: (J,N,H,2,2)
             return mean, _sym(cov + Q[:, :, :2, :2].transpose(1, 0, 2, 3)[:, None])
-        u, inv = _unique_steps((age[:, None] + h[None, :]).reshape(-1), nh)
-        F, Q = _mode_mats(u, self.config)
-        F, Q = F[inv], Q[inv]  # (N*H,J,S,S)
+        # The tables of the distinct ages' horizons (a frame's coasting vehicles share a few ages):
+        # entry by entry each step's own matrices, without sorting all N*H steps.
+        ua, ia = _unique_steps(age)
+        F, Q = _mode_mats((ua[:, None] + h[None, :]).reshape(-1), self.config)
+        rows = (ia[:, None] * nh + np.arange(nh)).reshape(-1)
+        F, Q = F[rows], Q[rows]  # (N*H,J,S,S)
         Fp = F[:, :, :2, :].transpose(1, 0, 2, 3).reshape(J, n, nh, 2, S)
         mean = _dot_last(Fp * xj[:, :, None, None, :])
         Fv = Fp.reshape(J, n, 2 * nh, S)
@@ -938,12 +968,14 @@ class RoadKinematics:
                 for j in (0, 1)
             ]
             xn, Pn, _, _, lj, d2j = (np.concatenate(parts) for parts in zip(*steps, strict=True))
+        # Max, sums and clip over the two modes as elementwise operations on the columns: the
+        # same numbers (a sum of two is one addition) without the reductions' per-call cost.
         L = lj.reshape(2, n).T
-        L = np.exp(L - L.max(axis=1, keepdims=True))
+        L = np.exp(L - np.maximum(L[:, :1], L[:, 1:]))
         mu_new = cbar * L
-        mu_new /= mu_new.sum(axis=1, keepdims=True)
-        mu_new = np.clip(mu_new, 1e-6, 1.0)  # never lose a mode entirely
-        mu_new /= mu_new.sum(axis=1, keepdims=True)
+        mu_new /= mu_new[:, :1] + mu_new[:, 1:]
+        mu_new = np.minimum(np.maximum(mu_new, 1e-6), 1.0)  # never lose a mode entirely
+        mu_new /= mu_new[:, :1] + mu_new[:, 1:]
         X = xn.reshape(2, n, S).swapaxes(0, 1)
         PP = Pn.reshape(2, n, S, S).swapaxes(0, 1)
         jump = self._jumps(slots, np.minimum(d2j[:n], d2j[n:]))  # a jump only if both modes reject it
@@ -1010,9 +1042,10 @@ class RoadKinematics:
             vel=vel,
             acc=acc,
             speed=np.hypot(vel[:, 0], vel[:, 1]),
-            pos_cov=self._P[slots, :2, :2].copy(),
-            n_obs=self._n[slots].copy(),
-            t=self._t[slots].copy(),
+            # (fancy indexing copies already)
+            pos_cov=self._P[slots, :2, :2],
+            n_obs=self._n[slots],
+            t=self._t[slots],
             n_steady=self._n[slots] - self._n_at_jump[slots],
         )
 

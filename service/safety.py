@@ -73,19 +73,55 @@ class VehicleBatch:
             setattr(self, name, arr)
         if self.cls.shape != (n,):
             raise ValueError(f"VehicleBatch.cls: expected shape ({n},), got {self.cls.shape}")
-        if len(set(self.ids.tolist())) != n:  # (np.unique's sort costs more at these sizes)
+        self._check_ids_unique()
+        _check_batch_horizons(self.horizons)
+        self._check_finite(("pos", "vel", "footprint"))
+
+    def _check_ids_unique(self) -> None:
+        if len(set(self.ids.tolist())) != len(self.ids):  # (np.unique's sort costs more at these sizes)
             raise ValueError("VehicleBatch.ids: ids must be unique within a frame")
-        if np.any(np.diff(self.horizons) <= 0) or np.any(self.horizons <= 0):
-            raise ValueError(f"VehicleBatch.horizons: expected increasing positive seconds, got {self.horizons}")
-        for name in ("pos", "vel", "footprint"):
-            if not np.all(np.isfinite(getattr(self, name))):
+
+    def _check_finite(self, names: tuple[str, ...]) -> None:
+        for name in names:
+            if not np.isfinite(getattr(self, name)).all():
                 raise ValueError(f"VehicleBatch.{name}: values must be finite")
+
+    @staticmethod
+    def _trusted(**fields: np.ndarray) -> VehicleBatch:
+        """A batch of arrays already of the right dtypes and shapes, built without `__post_init__`.
+
+        For callers that made (or checked) them so, and checked the values that could be wrong:
+        the checks cost more than the rest of building a frame's batch.
+        """
+        batch = object.__new__(VehicleBatch)
+        batch.__dict__.update(fields)
+        return batch
 
     def __len__(self) -> int:
         return len(self.ids)
 
     def take(self, idx: np.ndarray) -> VehicleBatch:
         """The batch of vehicles ``idx`` (indices or a boolean mask), in that order."""
+        if isinstance(idx, np.ndarray) and idx.ndim == 1 and idx.dtype.kind in "biu" and len(self):
+            # Rows of a checked batch keep their dtypes, shapes and finite values: only repeated
+            # indices can make it invalid (numpy raises on a wrong mask or index itself).
+            sub = VehicleBatch._trusted(
+                ids=self.ids[idx],
+                cls=self.cls[idx],
+                pos=self.pos[idx],
+                vel=self.vel[idx],
+                acc=self.acc[idx],
+                speed=self.speed[idx],
+                footprint=self.footprint[idx],
+                pred_mean=self.pred_mean[idx],
+                pred_cov=self.pred_cov[idx],
+                horizons=self.horizons,
+                n_obs=self.n_obs[idx],
+            )
+            if len(sub):  # (an empty batch takes `__post_init__`'s canonical empty arrays)
+                if idx.dtype.kind != "b":
+                    sub._check_ids_unique()
+                return sub
         return VehicleBatch(
             ids=self.ids[idx],
             cls=self.cls[idx],
@@ -151,6 +187,16 @@ class VehicleBatch:
         )
 
 
+def _check_batch_horizons(h: np.ndarray) -> None:
+    """Increasing positive seconds, one number at a time (a few of them: numpy's per-call cost dominates).
+
+    As ``np.diff(h) <= 0`` and ``h <= 0`` would flag them (NaN passes, as it did).
+    """
+    hl = h.tolist()
+    if any(b - a <= 0 for a, b in zip(hl[:-1], hl[1:], strict=True)) or any(v <= 0 for v in hl):
+        raise ValueError(f"VehicleBatch.horizons: expected increasing positive seconds, got {h}")
+
+
 def batch_from_state(
     kin: RoadKinematics,
     ids: np.ndarray | Sequence[int],
@@ -174,10 +220,10 @@ def batch_from_state(
     if rel.shape != (n, 4, 2):
         raise ValueError(f"batch_from_state: footprint_rel must have shape ({n}, 4, 2) for {n} ids, got {rel.shape}")
     cls = np.asarray(classes, dtype=str).reshape(-1)
-    st = kin.state(ids_a) if n else None
-    keep = st.n_obs >= min_obs if st is not None else np.zeros(0, dtype=bool)
+    # The kept vehicles' state and prediction from one id lookup (the numbers of `state` and `predict`).
+    slots, keep = kin._kept_slots(ids_a, min_obs) if n else (None, np.zeros(0, dtype=bool))
     ids_a, rel, cls = ids_a[keep], rel[keep], cls[keep]
-    if st is None or len(ids_a) == 0:
+    if len(ids_a) == 0:
         return VehicleBatch(
             ids=ids_a,
             cls=np.zeros(0, dtype=str),
@@ -191,22 +237,30 @@ def batch_from_state(
             horizons=hz,
             n_obs=np.zeros(0, dtype=np.int64),
         )
-    mean, cov = kin.predict(np.concatenate([[0.0], hz]), ids_a)
+    vel, acc, speed, n_steady, mean, cov = kin._frame_motion(slots[keep], np.concatenate([[0.0], hz]))
     pos = mean[:, 0, :]
-    return VehicleBatch(
+    batch = VehicleBatch._trusted(
         ids=ids_a,
         cls=cls,
         pos=pos,
-        vel=st.vel[keep],
-        acc=st.acc[keep],
-        speed=st.speed[keep],
+        vel=vel,
+        acc=acc,
+        speed=speed,
         footprint=rel + pos[:, None, :],
         pred_mean=mean[:, 1:],
         pred_cov=cov[:, 1:],
         horizons=hz,
         # what the safety measures may trust: fixes since the track last jumped onto another blob
-        n_obs=st.n_steady[keep],
+        n_obs=n_steady,
     )
+    # Every array has its dtype and shape by construction: what `__post_init__` would still find
+    # wrong is a repeated id, bad horizons or non-finite values (a finite footprint, the centre
+    # plus finite offsets, has a finite centre: on any doubt all three are checked in its order).
+    batch._check_ids_unique()
+    _check_batch_horizons(hz)
+    if not (np.isfinite(batch.footprint).all() and np.isfinite(vel).all()):
+        batch._check_finite(("pos", "vel", "footprint"))
+    return batch
 
 
 def box_footprint(center: np.ndarray, length: float = 4.5, width: float = 1.8, heading: float = 0.0) -> np.ndarray:

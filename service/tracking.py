@@ -146,20 +146,20 @@ def buffered_iou(a: np.ndarray, b: np.ndarray, buf: np.ndarray) -> np.ndarray:
     a = np.asarray(a, dtype=float).reshape(-1, 4)
     b = np.asarray(b, dtype=float).reshape(-1, 4)
     k = np.asarray(buf, dtype=float).reshape(-1, 1)
-    # The buffered corners one coordinate at a time, a's (N,1) and b's (N,M): the numbers of
-    # `buffered` and of one (N,M,4) array, without building those.
-    wa, ha = a[:, 2:3] - a[:, 0:1], a[:, 3:4] - a[:, 1:2]
-    ax1, ay1 = a[:, 0:1] + k * -wa, a[:, 1:2] + k * -ha
-    ax2, ay2 = a[:, 2:3] + k * wa, a[:, 3:4] + k * ha
-    wb = (b[:, 2] - b[:, 0])[None, :]
-    hb = (b[:, 3] - b[:, 1])[None, :]
-    bx1, by1 = b[None, :, 0] + k * -wb, b[None, :, 1] + k * -hb
-    bx2, by2 = b[None, :, 2] + k * wb, b[None, :, 3] + k * hb
-    ix = np.clip(np.minimum(ax2, bx2) - np.maximum(ax1, bx1), 0.0, None)
-    iy = np.clip(np.minimum(ay2, by2) - np.maximum(ay1, by1), 0.0, None)
-    inter = ix * iy
-    area_a = (ax2 - ax1) * (ay2 - ay1)
-    area_b = (bx2 - bx1) * (by2 - by1)
+    # The buffered corners, x and y at once (leading axis): a's (2,N,1) and b's (2,N,M), the
+    # numbers of `buffered` (``x - k w`` is ``x + k (-w)`` exactly) with half the calls of one
+    # coordinate at a time (their per-call cost is the time at these sizes).
+    kk = k[None]
+    at, bt = a.T.copy()[:, :, None], b.T.copy()[:, None, :]  # (4,N,1), (4,1,M), C order throughout
+    kwa = kk * (at[2:] - at[:2])
+    lo_a, hi_a = at[:2] - kwa, at[2:] + kwa
+    kwb = kk * (bt[2:] - bt[:2])
+    lo_b, hi_b = bt[:2] - kwb, bt[2:] + kwb
+    ov = np.clip(np.minimum(hi_a, hi_b) - np.maximum(lo_a, lo_b), 0.0, None)
+    inter = ov[0] * ov[1]
+    size_a, size_b = hi_a - lo_a, hi_b - lo_b
+    area_a = size_a[0] * size_a[1]
+    area_b = size_b[0] * size_b[1]
     union = area_a + area_b - inter
     with np.errstate(invalid="ignore", divide="ignore"):
         return np.where(union > 0, inter / union, 0.0)
@@ -206,9 +206,11 @@ def _boxes_of(X: np.ndarray) -> np.ndarray:
     """Boxes x1,y1,x2,y2 (T,4) of filter states (T,8); sizes below 1 px count as 1 px (as ``_TrackState.box``)."""
     if len(X) == 0:
         return np.zeros((0, 4))
-    cx, cy = X[:, 0], X[:, 1]
-    w, h = np.maximum(X[:, 2], 1.0), np.maximum(X[:, 3], 1.0)
-    return np.column_stack([cx - w / 2.0, cy - h / 2.0, cx + w / 2.0, cy + h / 2.0])
+    half = np.maximum(X[:, 2:4], 1.0) / 2.0  # (both corners from the centre and the half sizes at once)
+    out = np.empty((len(X), 4))
+    np.subtract(X[:, :2], half, out=out[:, :2])
+    np.add(X[:, :2], half, out=out[:, 2:])
+    return out
 
 
 def _majority(votes: Counter) -> str:
@@ -296,17 +298,19 @@ class Tracker:
 
         # 1. predict every track to this frame (all filters in one batched step).
         X, P = self._predict_all(steps)
+        tsu_l = []
         for s in self._tracks:
             s.age += 1
             s.time_since_update += steps
             s.det_index = None
             s.contour = None
+            tsu_l.append(s.time_since_update)
 
         n_trk = len(self._tracks)
         trk_boxes = _boxes_of(X)
         iou = None  # the plain IoU, only where a pass needs it (entry by entry the same numbers)
         if c.buffer > 0 or c.coast_buffer_growth > 0:
-            tsu = np.array([s.time_since_update for s in self._tracks], dtype=float)
+            tsu = np.array(tsu_l, dtype=float)
             b_trk = c.buffer + np.minimum(c.coast_buffer_growth * np.maximum(tsu - steps, 0.0), 1.0)
             biou = buffered_iou(trk_boxes, boxes, b_trk)
         else:
@@ -483,8 +487,7 @@ class Tracker:
             X = np.stack([s.kf.x for s in self._tracks])
             P = np.stack([s.kf.P for s in self._tracks])
         # A size that would collapse: freeze the size change.
-        X[:, 6] = np.where(X[:, 2] + steps * X[:, 6] <= 1.0, 0.0, X[:, 6])
-        X[:, 7] = np.where(X[:, 3] + steps * X[:, 7] <= 1.0, 0.0, X[:, 7])
+        X[:, 6:8] = np.where(X[:, 2:4] + steps * X[:, 6:8] <= 1.0, 0.0, X[:, 6:8])  # (width and height at once)
         F = self._transition(steps)
         scale = np.maximum(X[:, 3], 1.0) ** 2 * steps  # noise proportional to the box height
         X = X @ F.T
@@ -497,14 +500,10 @@ class Tracker:
         filterpy's update with H = [I 0]: S = H P Hᵀ + R, K = P Hᵀ S⁻¹, x += K (z - H x) and the
         Joseph form P = (I - K H) P (I - K H)ᵀ + K R Kᵀ.
         """
-        z = np.column_stack(
-            [
-                (boxes[:, 0] + boxes[:, 2]) / 2.0,
-                (boxes[:, 1] + boxes[:, 3]) / 2.0,
-                boxes[:, 2] - boxes[:, 0],
-                boxes[:, 3] - boxes[:, 1],
-            ]
-        )
+        z = np.empty((len(boxes), 4))  # centre and size, x and y at once
+        np.add(boxes[:, :2], boxes[:, 2:], out=z[:, :2])
+        z[:, :2] /= 2.0
+        np.subtract(boxes[:, 2:], boxes[:, :2], out=z[:, 2:])
         x, Pk = X[ti], P[ti]
         R = self._R_unit * (z[:, 3] ** 2)[:, None, None]
         PHT = Pk[:, :, :4]
