@@ -476,26 +476,15 @@ def markdown_table(summary: dict) -> str:
             "3.01 / 2.50",
         ),
     ]
-    for h, paper in (("0.12", "0.243 / 0.174"), ("0.24", "0.356 / 0.326")):
-        own = s["prediction_own_abs_m"][h]
-        rows.append(
-            (
-                f"Position prediction +{h} s, against the track's own later position (m)",
-                _fmt(own["mean"]),
-                _fmt(own["median"]),
-                paper,
-            )
-        )
-    for h, paper in (("0.12", "2.53 / 1.84"), ("0.24", "3.01 / 2.50")):
-        own = s["prediction_own_speed_abs_kmh"][h]
-        rows.append(
-            (
-                f"Speed prediction +{h} s, against the track's own later speed (km/h)",
-                _fmt(own["mean"]),
-                _fmt(own["median"]),
-                paper,
-            )
-        )
+    own_rows = (
+        ("prediction_own_abs_m", "Position", "position (m)", ("0.243 / 0.174", "0.356 / 0.326")),
+        ("prediction_own_speed_abs_kmh", "Speed", "speed (km/h)", ("2.53 / 1.84", "3.01 / 2.50")),
+    )
+    for key, what, later, papers in own_rows:
+        for h, paper in zip(("0.12", "0.24"), papers, strict=True):
+            own = s[key][h]
+            label = f"{what} prediction +{h} s, against the track's own later {later}"
+            rows.append((label, _fmt(own["mean"]), _fmt(own["median"]), paper))
     lines = ["| measure | mean | median | paper (mean / median) |", "|---|---|---|---|"]
     lines += [f"| {a} | {b} | {c} | {d} |" for a, b, c, d in rows]
     lines.append("")

@@ -102,39 +102,19 @@ class VehicleBatch:
 
     def take(self, idx: np.ndarray) -> VehicleBatch:
         """The batch of vehicles ``idx`` (indices or a boolean mask), in that order."""
+        rows = {
+            name: getattr(self, name)[idx]
+            for name in ("ids", "cls", "pos", "vel", "acc", "speed", "footprint", "pred_mean", "pred_cov", "n_obs")
+        }
         if isinstance(idx, np.ndarray) and idx.ndim == 1 and idx.dtype.kind in "biu" and len(self):
             # Rows of a checked batch keep their dtypes, shapes and finite values: only repeated
             # indices can make it invalid (numpy raises on a wrong mask or index itself).
-            sub = VehicleBatch._trusted(
-                ids=self.ids[idx],
-                cls=self.cls[idx],
-                pos=self.pos[idx],
-                vel=self.vel[idx],
-                acc=self.acc[idx],
-                speed=self.speed[idx],
-                footprint=self.footprint[idx],
-                pred_mean=self.pred_mean[idx],
-                pred_cov=self.pred_cov[idx],
-                horizons=self.horizons,
-                n_obs=self.n_obs[idx],
-            )
+            sub = VehicleBatch._trusted(**rows, horizons=self.horizons)
             if len(sub):  # (an empty batch takes `__post_init__`'s canonical empty arrays)
                 if idx.dtype.kind != "b":
                     sub._check_ids_unique()
                 return sub
-        return VehicleBatch(
-            ids=self.ids[idx],
-            cls=self.cls[idx],
-            pos=self.pos[idx],
-            vel=self.vel[idx],
-            acc=self.acc[idx],
-            speed=self.speed[idx],
-            footprint=self.footprint[idx],
-            pred_mean=self.pred_mean[idx],
-            pred_cov=self.pred_cov[idx],
-            horizons=self.horizons,
-            n_obs=self.n_obs[idx],
-        )
+        return VehicleBatch(**rows, horizons=self.horizons)
 
     @classmethod
     def from_kinematics(
