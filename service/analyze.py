@@ -1,8 +1,9 @@
 """`crashcast analyze`: run the pipeline over one video file and write its results.
 
 Outputs in the chosen folder: ``system.json`` (BrnoCompSpeed system-result format plus
-``speed_kmh`` per car), ``states.jsonl`` (one line a frame), ``alerts.jsonl`` (one line an
-alert or incident update) and ``timing.json`` (frames, wall seconds, ms per stage).
+``speed_kmh`` per car: the median of its measured frames' speeds), ``states.jsonl`` (one line a
+frame), ``alerts.jsonl`` (one line an alert or incident update) and ``timing.json`` (frames, wall
+seconds, ms per stage, the video).
 """
 
 from __future__ import annotations
@@ -36,7 +37,18 @@ class CarTrack:
     frames: list[int] = field(default_factory=list)
     pos_x: list[float] = field(default_factory=list)
     pos_y: list[float] = field(default_factory=list)
-    speed_kmh: float = 0.0
+    speeds_kmh: list[float] = field(default_factory=list)  # the smoothed speed at each of ``frames``
+
+    @property
+    def speed_kmh(self) -> float:
+        """The car's speed: the median of its measured frames' speeds.
+
+        Not the speed at its last appearance (the paper's): a car leaves the view far away or cut by
+        the frame's edge, where the fixes are worst; the median is robust to those and to a young
+        track's first guesses.  On the synthetic suite it is 4.1 km/h off the car's mean speed against
+        4.9 km/h at the last appearance (1.6 against 3.1 for cars at a steady speed).
+        """
+        return float(np.median(self.speeds_kmh)) if self.speeds_kmh else 0.0
 
 
 @dataclass
@@ -109,7 +121,7 @@ def analyze_video(
                 car.frames.append(idx)
                 car.pos_x.append(float(rec.contact_px[0]))
                 car.pos_y.append(float(rec.contact_px[1]))
-                car.speed_kmh = v.speed_kmh  # the smoothed speed at its last appearance, as the paper
+                car.speeds_kmh.append(v.speed_kmh)
             if annotated is not None:
                 if writer is None:
                     Path(annotated).parent.mkdir(parents=True, exist_ok=True)

@@ -39,6 +39,8 @@ IOU_MIN = 0.5
 CRASH_WINDOW_S = 5.0  # crash alerts within this of a true contact belong to it
 STOPPED_LATENCY_S = 5.0
 CRASH_TYPES = ("crash_predicted", "crash_detected")
+# Vehicles whose true speed varies less than this (std over their life) drive at a steady speed.
+STEADY_SPEED_STD_KMH = 1.0
 # A later estimate this close to the prediction is the prediction: the track had no fix in between.
 SAME_ESTIMATE_M = 1e-6
 
@@ -54,6 +56,10 @@ class SceneScore:
     id_switches: int = 0
     speed_err: list[float] = field(default_factory=list)  # km/h per matched frame
     speed_err_last: list[float] = field(default_factory=list)  # paper: last smoothed speed vs mean truth speed
+    speed_err_car: list[float] = field(default_factory=list)  # system.json's speed_kmh per car vs mean truth speed
+    # the same two, only for vehicles whose true speed hardly changes (the paper's highway setting)
+    speed_err_last_steady: list[float] = field(default_factory=list)
+    speed_err_car_steady: list[float] = field(default_factory=list)
     pos_err: list[float] = field(default_factory=list)
     pred_err: dict[str, list[float]] = field(default_factory=lambda: defaultdict(list))
     pred_speed_err: dict[str, list[float]] = field(default_factory=lambda: defaultdict(list))
@@ -258,8 +264,21 @@ def score_scene(truth_dir: str | Path, analyze_dir: str | Path) -> SceneScore:
             if mine is not None:
                 sc.pred_own_err[h].append(mine[0])
                 sc.pred_own_speed_err[h].append(mine[1])
+    steady = {vid for vid, v in by_id.items() if float(np.std(v.speed_kmh)) < STEADY_SPEED_STD_KMH}
     for speed, vid in last.values():
-        sc.speed_err_last.append(abs(speed - float(np.mean(by_id[vid].speed_kmh))))
+        err = abs(speed - float(np.mean(by_id[vid].speed_kmh)))
+        sc.speed_err_last.append(err)
+        if vid in steady:
+            sc.speed_err_last_steady.append(err)
+    system = analyze_dir / "system.json"
+    if system.exists():  # the same cars: tracks that were their vehicle's after the warm-up
+        per_car = {c["id"]: c.get("speed_kmh") for c in json.loads(system.read_text()).get("cars", [])}
+        for tid, (_, vid) in last.items():
+            if per_car.get(tid) is not None:
+                err = abs(per_car[tid] - float(np.mean(by_id[vid].speed_kmh)))
+                sc.speed_err_car.append(err)
+                if vid in steady:
+                    sc.speed_err_car_steady.append(err)
 
     # --- distance measurement with the calibration analyze used ------------------------------
     _distances(sc, truth, truth_dir, analyze_dir)
@@ -376,6 +395,9 @@ def summarise(scores: list[SceneScore]) -> dict:
         "id_switches": sum(s.id_switches for s in scores),
         "speed_abs_kmh": _stats(cat("speed_err")),
         "speed_last_abs_kmh": _stats(cat("speed_err_last")),
+        "speed_car_abs_kmh": _stats(cat("speed_err_car")),
+        "speed_last_abs_kmh_steady": _stats(cat("speed_err_last_steady")),
+        "speed_car_abs_kmh_steady": _stats(cat("speed_err_car_steady")),
         "position_abs_m": _stats(cat("pos_err")),
         "prediction_abs_m": {h: _stats(cat_h("pred_err", h)) for h in ("0.12", "0.24")},
         "prediction_speed_abs_kmh": {h: _stats(cat_h("pred_speed_err", h)) for h in ("0.12", "0.24")},
@@ -450,6 +472,12 @@ def markdown_table(summary: dict) -> str:
             _fmt(s["speed_last_abs_kmh"]["median"]),
             "2.77 / 1.86",
         ),
+        (
+            "Speed per car, `system.json` (median of its frames; km/h)",
+            _fmt(s["speed_car_abs_kmh"]["mean"]),
+            _fmt(s["speed_car_abs_kmh"]["median"]),
+            "-",
+        ),
         ("Position (m)", _fmt(s["position_abs_m"]["mean"]), _fmt(s["position_abs_m"]["median"]), "-"),
         (
             "Position prediction +0.12 s (m)",
@@ -495,7 +523,11 @@ def markdown_table(summary: dict) -> str:
         f"False crash alerts: {s['false_crash_alerts']} "
         f"({_fmt(s['false_crash_alerts_per_hour_steady'], nd=1)} per camera-hour on crash-free scenes). "
         f"Stopped vehicles reported within 5 s: {s['stopped_reported_within_5s']}/{s['stopped_vehicles']}. "
-        f"Id switches: {s['id_switches']}."
+        f"Id switches: {s['id_switches']}. "
+        f"Vehicles at a steady speed (true std < {STEADY_SPEED_STD_KMH:g} km/h): speed per car "
+        f"{_fmt(s['speed_car_abs_kmh_steady']['mean'])} / {_fmt(s['speed_car_abs_kmh_steady']['median'])} km/h, "
+        f"at last appearance {_fmt(s['speed_last_abs_kmh_steady']['mean'])} / "
+        f"{_fmt(s['speed_last_abs_kmh_steady']['median'])} km/h (mean / median)."
     )
     return "\n".join(lines)
 

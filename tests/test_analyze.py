@@ -7,6 +7,7 @@ import subprocess
 import sys
 from pathlib import Path
 
+import numpy as np
 import pytest
 
 from service.schemas import Alert, FrameState
@@ -51,6 +52,20 @@ def test_outputs_follow_the_formats(rear_end: tuple[Path, Path]) -> None:
     assert {"decode", "detect", "track", "box3d", "kinematics", "danger"} <= set(timing["ms_per_frame"])
 
 
+def test_a_cars_speed_is_the_median_of_its_measured_frames(rear_end: tuple[Path, Path]) -> None:
+    _, out = rear_end
+    speed_at: dict[tuple[int, int], float] = {}
+    for line in (out / "states.jsonl").read_text().splitlines():
+        st = json.loads(line)
+        for v in st["vehicles"]:
+            speed_at[(v["id"], st["frame"])] = v["speed_kmh"]
+    cars = json.loads((out / "system.json").read_text())["cars"]
+    assert cars
+    for car in cars:
+        speeds = [speed_at[(car["id"], f)] for f in car["frames"]]
+        assert car["speed_kmh"] == pytest.approx(float(np.median(speeds)), abs=1e-9)
+
+
 def test_eval_scores_the_scene_against_truth(rear_end: tuple[Path, Path]) -> None:
     scene, out = rear_end
     res = _cli("eval", str(scene), str(out), "--json")
@@ -60,6 +75,7 @@ def test_eval_scores_the_scene_against_truth(rear_end: tuple[Path, Path]) -> Non
     assert s["vehicle_recall"] >= 0.5
     assert s["speed_abs_kmh"]["median"] < 3.0
     assert s["distance_rel_along"]["mean"] < 0.02
+    assert s["speed_car_abs_kmh"]["n"] >= 1 and s["speed_car_abs_kmh"]["median"] < 5.0
     assert s["crashes"] == 1 and s["crashes_detected"] + s["crashes_predicted"] >= 1
     assert (out / "speed_error_hist.png").stat().st_size > 1000
 
