@@ -188,7 +188,13 @@ class TrackEstimate:
 
 # ---------------------------------------------------------------------------- batched maths
 def _templates(order: int) -> tuple[np.ndarray, np.ndarray, np.ndarray, np.ndarray, np.ndarray]:
-    """Exponent and coefficient tables of F and Q for ``order`` derivatives per axis (cached)."""
+    """Exponent and coefficient tables of F and Q for ``order`` derivatives per axis (cached).
+
+    State (x, y, vx, vy[, ax, ay]); per axis, with k derivatives (0 = position):
+    ``F[i, j] = dt^(j-i) / (j-i)!`` and ``Q[i, j] = q dt^(2k-1-i-j) / ((k-1-i)! (k-1-j)! (2k-1-i-j))``,
+    the exact discretisation of white noise on the k-th derivative: ``F = dt^eF * cF`` and
+    ``Q = dt^eQ * cQ * q[axis]``.
+    """
     if order in _TEMPLATES:
         return _TEMPLATES[order]
     k, S = order, 2 * order
@@ -229,48 +235,6 @@ def _unique_steps(d: np.ndarray, period: int | None = None) -> tuple[np.ndarray,
     return u, inv.reshape(-1)
 
 
-def _unique_mats(
-    dt: np.ndarray, order: int, q: np.ndarray, period: int | None = None, cv6: bool = False
-) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
-    """F, Q (U,S,S) of the distinct steps of ``dt`` and each step's index into them (cached per steps).
-
-    ``cv6``: the CV model (order 2) embedded in the CA state (acceleration rows zero), the IMM's steady mode.
-    """
-    d = np.asarray(dt, dtype=float).reshape(-1)
-    u, inv = _unique_steps(d, period)
-    qa = np.asarray(q, dtype=float)
-    key = (order, cv6, qa.tobytes(), u.tobytes())
-    mats = _MATS.get(key)
-    if mats is None:
-        if cv6:
-            F4, Q4, _ = _unique_mats(u, 2, qa)
-            F = np.zeros((len(u), 6, 6))
-            Q = np.zeros((len(u), 6, 6))
-            F[:, :4, :4], Q[:, :4, :4] = F4, Q4
-            mats = (F, Q)
-        else:
-            eF, cF, eQ, cQ, axis = _templates(order)
-            qm = np.where(axis >= 0, qa[np.maximum(axis, 0)], 0.0) * cQ
-            uu = u[:, None, None]
-            mats = (uu**eF * cF, uu**eQ * qm)
-        if len(_MATS) >= 256:  # steps and horizons repeat frame after frame; bound the cache all the same
-            _MATS.clear()
-        _MATS[key] = mats
-    return mats[0], mats[1], inv
-
-
-def _full_mats(dt: np.ndarray, order: int, q: np.ndarray, period: int | None = None) -> tuple[np.ndarray, np.ndarray]:
-    """Transition F and white-noise covariance Q (M,S,S) for steps dt (M,), state (x, y, vx, vy[, ax, ay]).
-
-    Per axis, with k derivatives (0 = position): ``F[i, j] = dt^(j-i) / (j-i)!`` and
-    ``Q[i, j] = q dt^(2k-1-i-j) / ((k-1-i)! (k-1-j)! (2k-1-i-j))`` -- the exact discretisation of
-    white noise on the k-th derivative.  Built for the distinct steps only: in a frame nearly all
-    vehicles share the same step (``period``: see `_unique_steps`).
-    """
-    F, Q, inv = _unique_mats(dt, order, q, period)
-    return F[inv], Q[inv]
-
-
 def _imm_mats(dt: np.ndarray, cfg: KinematicsConfig, period: int | None = None) -> tuple[np.ndarray, np.ndarray]:
     """F, Q (2M,S,S) of the IMM's two modes, steady CV (rows :M) then manoeuvre CA (rows M:), for steps dt (M,)."""
     u, inv = _unique_steps(np.asarray(dt, dtype=float).reshape(-1), period)
@@ -301,8 +265,8 @@ def _mode_key(cfg: KinematicsConfig) -> tuple:
 def _mode_tables(cfg: KinematicsConfig) -> tuple[tuple, np.ndarray, np.ndarray, np.ndarray, np.ndarray]:
     """Key and (J,S,S) exponent / coefficient tables of F and Q for the J modes of ``cfg``'s model.
 
-    The same tables as `_unique_mats` builds them (a CV mode of the IMM embedded in the CA state,
-    zero outside its block), precomputed once so that a frame's new step costs two powers.
+    `_templates`' tables with the process noise densities in (a CV mode of the IMM embedded in the
+    CA state, zero outside its block), precomputed once so that a frame's new step costs two powers.
     """
     key = _mode_key(cfg)
     tab = _TABLES.get(key)
@@ -328,8 +292,7 @@ def _mode_tables(cfg: KinematicsConfig) -> tuple[tuple, np.ndarray, np.ndarray, 
 def _mode_mats(u: np.ndarray, cfg: KinematicsConfig) -> tuple[np.ndarray, np.ndarray]:
     """F, Q (U,J,S,S) of every mode of ``cfg``'s model for the steps u (U,) (cached per steps).
 
-    Entry by entry the numbers of `_unique_mats` (``dt^e * c``), so that any grouping of the
-    steps gives the same matrices.
+    Entry by entry ``dt^e * c``, so that any grouping of the steps gives the same matrices.
     """
     key, e_f, c_f, e_q, q_m = _mode_tables(cfg)
     k = (key, u.tobytes())
@@ -415,8 +378,10 @@ def _sym(P: np.ndarray) -> np.ndarray:
 
 
 def _model_mats(dt: np.ndarray, cfg: KinematicsConfig) -> tuple[np.ndarray, np.ndarray]:
-    """F, Q (M,S,S) of the single Kalman model (cv or ca)."""
-    return _full_mats(dt, cfg.order, cfg.process_density())
+    """F, Q (M,S,S) of the single Kalman model (cv or ca) for steps dt (M,), built for the distinct steps."""
+    u, inv = _unique_steps(np.asarray(dt, dtype=float).reshape(-1))
+    F, Q = _mode_mats(u, cfg)
+    return F[inv, 0], Q[inv, 0]
 
 
 def _kf_step(
@@ -1145,7 +1110,7 @@ def smooth_track(
             xs[k] = xs[k] + G @ (xs[k + 1] - xps[k + 1])
             Ps[k] = _sym(Ps[k] + G @ (Ps[k + 1] - Pps[k + 1]) @ G.T)
         # The first point only served to start the second: extrapolate the smoothed motion back.
-        F0, _ = _full_mats(np.array([t[0] - t[1]]), cfg.order, run_cfg.process_density())
+        F0, _ = _model_mats(np.array([t[0] - t[1]]), run_cfg)
         xs[0] = F0[0] @ xs[1]
         Ps[0] = Ps[1]
     vel = xs[:, 2:4]

@@ -19,6 +19,7 @@ from collections.abc import Sequence
 
 import numpy as np
 import pytest
+from kin_reference import _full_mats, _model_mats, _unique_mats
 
 import service.kinematics as kin_mod
 import service.tracking as trk_mod
@@ -27,10 +28,7 @@ from service.kinematics import (
     KinematicState,
     RoadKinematics,
     _check_cov,
-    _full_mats,
-    _model_mats,
     _sym,
-    _unique_mats,
     _unique_steps,
 )
 from service.tracking import (

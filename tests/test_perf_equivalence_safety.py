@@ -11,11 +11,12 @@ from __future__ import annotations
 
 import numpy as np
 import pytest
+from kin_reference import _full_mats
 
 from service.danger_config import DangerConfig
 from service.danger_map import _groups, danger_map
 from service.gaps import pair_gaps, quad_distance
-from service.kinematics import KinematicsConfig, RoadKinematics, _full_mats, _kf_step, _unique_steps
+from service.kinematics import KinematicsConfig, RoadKinematics, _kf_step, _unique_steps
 from service.safety import VehicleBatch, _ray_hits, box_footprint, inside_convex, pair_measures, swept_ttc
 
 
