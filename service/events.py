@@ -369,7 +369,6 @@ class EventEngine:
         self._records: dict[str, ConflictRecord] = {}
         self._timers = _Sustain(self.cfg.grace_s)
         self._t_last = -math.inf
-        self._n_now = 0  # vehicles in the frame being stepped
 
     # ---------------------------------------------------------------------------- public API
 
@@ -391,7 +390,6 @@ class EventEngine:
         speed = batch.speed
         valid = batch.n_obs >= cfg.min_obs
         self._remember(t, batch)
-        self._n_now = n
         pm = measures.pairs
 
         if n >= 2:
@@ -446,7 +444,7 @@ class EventEngine:
         self._crash_predicted(out, frame, t, batch, pm, measures, index, valid)
         self._stopped(out, frame, t, batch, valid)
         self._speeding(out, frame, t, batch, valid)
-        self._expire(t)
+        self._expire(t, n)
         return out
 
     MAX_RECORDS = 10_000  # a long-running camera keeps this many conflict records (oldest dropped first)
@@ -821,7 +819,8 @@ class EventEngine:
             sev = (kmh[i] - limit) / (0.5 * limit)
             self._emit(out, key, "speeding", (vid,), frame, t, sev, (float(batch.pos[i, 0]), float(batch.pos[i, 1])), m)
 
-    def _expire(self, t: float) -> None:
+    def _expire(self, t: float, n_now: int) -> None:
+        """Forget what is over; ``n_now`` vehicles are in this frame (all remembered by `_remember`)."""
         cfg = self.cfg
         self._timers.prune(t)
         if len(self._incidents) > 64:
@@ -830,7 +829,7 @@ class EventEngine:
             excess = len(self._records) - self.MAX_RECORDS
             for k in sorted(self._records, key=lambda k: self._records[k].t_end)[:excess]:
                 del self._records[k]
-        if len(self._vehicles) == self._n_now:
+        if len(self._vehicles) == n_now:
             return  # every vehicle remembered is in this frame (seen now): none to forget
         old = [k for k, v in self._vehicles.items() if t - v.last_seen > cfg.incident_close_s]
         for k in old:
