@@ -5,9 +5,9 @@ and the per-frame cost of tracking + kinematics + danger for 10, 30 and 100 vehi
     python -m bench.pipeline --per-frame-only [--baseline OLD_CHECKOUT] [--reps 3]
 
 Without --video it renders a 20 s 1080p `steady` scene first (cached in /tmp).  --per-frame-only
-skips the video timings; --baseline DIR (e.g. ``git archive HEAD~1 | tar -x -C DIR``) runs that
-checkout's `per_frame_cost` in a subprocess, alternating with this one's, and prints medians over
---reps runs of each, so that both meet the same machine load.
+skips the video timings; --baseline DIR (e.g. ``git archive HEAD~1 | tar -x -C DIR``) times this file's workload on that
+checkout's `service` in a subprocess, alternating with this one's, and prints medians over --reps
+runs of each, so that both meet the same traffic and the same machine load.
 Targets: analyze/decode ratio >= 0.5, analyze >= 25 fps, tracking+kinematics+danger < 5 ms at 30.
 """
 
@@ -74,16 +74,30 @@ def _vehicle_boxes(cal: Calibration, pos: np.ndarray) -> tuple[np.ndarray, list[
 
 
 def per_frame_cost(cal: Calibration, n_vehicles: int, frames: int = 100) -> dict[str, float]:
-    """ms per frame of tracker, kinematics and danger+events with n vehicles on 4 lanes."""
-    # Free flow on four lanes (two each way), 25 m headways, no wrap-around: every vehicle
-    # stays in view for the whole run, as a busy camera would see it.
+    """ms per frame of tracker, kinematics and danger+events with n vehicles in view on 4 lanes.
+
+    Steady, dense flow: two lanes each way, 25 m headways (0.9-1.1 s at the lanes' 22-28 m/s: close
+    following, with a few tenths of a m/s between the vehicles of a lane, so they neither collide nor
+    pass through one another), each lane a stretch that holds a quarter of the vehicles; one that
+    leaves the stretch comes back at its other end as a new vehicle (a new track, while the old one
+    coasts out and expires), so tracks of every age are in view at once, as a busy camera sees them.
+    Frames are timed once the slowest vehicle has come round the whole stretch: ``track``,
+    ``kinematics``, ``danger``, ``total`` are means over ``frames`` such frames and ``worst`` the
+    costliest of them.  ``startup`` is the mean total of frames 10-109, while all n tracks start
+    together and reach the danger map's fixes (``predict_min_obs``) at once, with the wide
+    covariances of young tracks: what a worker pays once, when it starts on a busy road.
+    """
     rng = np.random.default_rng(n_vehicles)
     lanes = np.array([9.3, 12.8, 17.3, 20.8])
     lane = np.arange(n_vehicles) % 4
     slot = np.arange(n_vehicles) // 4
-    direction = np.where(lane < 2, 1.0, -1.0)
-    speed = rng.uniform(22, 28, n_vehicles) * direction
-    x0 = np.where(direction > 0, 20.0 + 25.0 * slot, 20.0 + 25.0 * slot + 6.0 * frames * 0.04)
+    headway, x_start, dt = 25.0, 20.0, 0.04
+    stretch = headway * max(1, math.ceil(n_vehicles / 4))
+    lane_speed = rng.uniform(22, 28, 4)
+    speed = (lane_speed[lane] + rng.uniform(-0.3, 0.3, n_vehicles)) * np.where(lane < 2, 1.0, -1.0)
+    warmup = math.ceil(stretch / np.abs(speed).min() / dt) + 10
+    startup = (10, 110)
+    total_frames = max(warmup, startup[1]) + frames
     tracker = Tracker(TrackerConfig(report_coasting=5))
     kin = RoadKinematics()
     cfg = DangerConfig()
@@ -91,11 +105,10 @@ def per_frame_cost(cal: Calibration, n_vehicles: int, frames: int = 100) -> dict
     events = EventEngine(cfg, analyzer=analyzer)
     horizons = np.asarray(DANGER_HORIZONS)
     rel = np.array([[2.25, 0.9], [-2.25, 0.9], [-2.25, -0.9], [2.25, -0.9]])  # 4.5 x 1.8 m footprint
-    cost = {"track": 0.0, "kinematics": 0.0, "danger": 0.0}
-    dt = 0.04
-    for f in range(frames):
+    cost = np.zeros((total_frames, 3))  # track, kinematics, danger+events
+    for f in range(total_frames):
         t = f * dt
-        x = x0 + speed * t
+        x = x_start + np.mod(headway * slot + speed * t, stretch)
         pos = np.column_stack([x, lanes[lane]])
         boxes, hulls = _vehicle_boxes(cal, pos)
         seen = np.all(np.isfinite(boxes), axis=1)  # a detector only reports what is in the picture
@@ -106,6 +119,8 @@ def per_frame_cost(cal: Calibration, n_vehicles: int, frames: int = 100) -> dict
         t0 = time.perf_counter()
         tracks = tracker.update(dets, t)
         t1 = time.perf_counter()
+        if tracker.removed_ids:  # as the pipeline does: ended tracks leave the kinematics
+            kin.forget(tracker.removed_ids)
         ids = np.array([tr.id for tr in tracks], dtype=np.int64)
         det_of = np.array([tr.extra["det_index"] if tr.extra.get("det_index") is not None else -1 for tr in tracks])
         meas = det_of >= 0
@@ -119,38 +134,47 @@ def per_frame_cost(cal: Calibration, n_vehicles: int, frames: int = 100) -> dict
             measures = analyzer.update(f, t, batch)
             events.step(f, t, batch, measures)
         t3 = time.perf_counter()
-        if f >= 10:  # after warm-up: tracks confirmed, filters converged
-            cost["track"] += (t1 - t0) * 1e3
-            cost["kinematics"] += (t2 - t1) * 1e3
-            cost["danger"] += (t3 - t2) * 1e3
-    n = frames - 10
-    out = {k: v / n for k, v in cost.items()}
-    out["total"] = sum(out.values())
+        cost[f] = np.array([t1 - t0, t2 - t1, t3 - t2]) * 1e3
+    steady = cost[total_frames - frames :]
+    out = dict(zip(("track", "kinematics", "danger"), steady.mean(axis=0).tolist(), strict=True))
+    out["total"] = float(steady.sum(axis=1).mean())
+    out["worst"] = float(steady.sum(axis=1).max())
+    out["startup"] = float(cost[startup[0] : startup[1]].sum(axis=1).mean())
     return out
 
 
+# The child times this file's workload on the checkout named on its command line: `service` comes from
+# there (first on sys.path), this bench module from here, so both runs meet the same traffic.
 _CHILD = """
-import json, sys
+import importlib.util, json, sys
+sys.path.insert(0, sys.argv[1])
+spec = importlib.util.spec_from_file_location("crashcast_bench_pipeline", sys.argv[2])
+bp = importlib.util.module_from_spec(spec)
+spec.loader.exec_module(bp)
 from service.calibration_file import load_calibration
-import bench.pipeline as bp
-print(json.dumps(bp.per_frame_cost(load_calibration(sys.argv[1]), int(sys.argv[2]))))
+print(json.dumps(bp.per_frame_cost(load_calibration(sys.argv[3]), int(sys.argv[4]))))
 """
 
 
 def _cost_in(root: Path, calibration: Path, n: int) -> dict[str, float]:
-    """`per_frame_cost` of the checkout at ``root``, in a fresh interpreter that imports only it."""
+    """`per_frame_cost` on the checkout at ``root``, in a fresh interpreter that imports its `service` only."""
     import json
-    import os
     import subprocess
     import sys
 
-    env = {**os.environ, "PYTHONPATH": str(root)}
     out = subprocess.run(
-        [sys.executable, "-c", _CHILD, str(calibration), str(n)], cwd=root, env=env, capture_output=True, text=True
+        [sys.executable, "-c", _CHILD, str(root), __file__, str(calibration), str(n)],
+        cwd=root,
+        capture_output=True,
+        text=True,
     )
     if out.returncode != 0:
         raise RuntimeError(f"per_frame_cost in {root} failed:\n{out.stderr[-2000:]}")
     return json.loads(out.stdout.strip().splitlines()[-1])
+
+
+_KEYS = ("track", "kinematics", "danger", "total", "worst", "startup")
+_HEAD = "| track | kinematics | danger+events | total | worst frame | startup |"
 
 
 def compare(calibration: Path, baseline: Path, reps: int, counts: tuple[int, ...] = (10, 30, 100)) -> None:
@@ -161,14 +185,21 @@ def compare(calibration: Path, baseline: Path, reps: int, counts: tuple[int, ...
         for n in counts:
             for tag, root in (("before", baseline), ("after", here)):
                 runs.setdefault((tag, n), []).append(_cost_in(root, calibration, n))
-    keys = ("track", "kinematics", "danger", "total")
     print(f"per-frame cost (ms, median of {reps} alternated runs): before = {baseline}, after = {here}")
-    print("| vehicles | run | track | kinematics | danger+events | total |")
-    print("|---|---|---|---|---|---|")
+    print("| vehicles | run " + _HEAD)
+    print("|---" * (2 + len(_KEYS)) + "|")
     for n in counts:
         for tag in ("before", "after"):
-            med = {k: float(np.median([r[k] for r in runs[(tag, n)]])) for k in keys}
-            print(f"| {n} | {tag} | " + " | ".join(f"{med[k]:.2f}" for k in keys) + " |")
+            med = {k: float(np.median([r[k] for r in runs[(tag, n)]])) for k in _KEYS}
+            print(f"| {n} | {tag} | " + " | ".join(f"{med[k]:.2f}" for k in _KEYS) + " |")
+
+
+def _print_costs(cal: Calibration) -> None:
+    print("| vehicles " + _HEAD)
+    print("|---" * (1 + len(_KEYS)) + "|")
+    for n in (10, 30, 100):
+        c = per_frame_cost(cal, n)
+        print(f"| {n} | " + " | ".join(f"{c[k]:.2f}" for k in _KEYS) + " |")
 
 
 def main() -> None:
@@ -196,11 +227,7 @@ def main() -> None:
         compare(args.calibration, args.baseline, args.reps)
         return
     if args.per_frame_only:
-        print("| vehicles | track | kinematics | danger+events | total |")
-        print("|---|---|---|---|---|")
-        for n in (10, 30, 100):
-            c = per_frame_cost(cal, n)
-            print(f"| {n} | {c['track']:.2f} | {c['kinematics']:.2f} | {c['danger']:.2f} | {c['total']:.2f} |")
+        _print_costs(cal)
         return
     dec = decode_fps(args.video, args.frames)
     ana, stages = analyze_fps(args.video, cal, args.frames)
@@ -211,11 +238,7 @@ def main() -> None:
     print(f"analyze:       {ana:7.1f} fps   ratio analyze/decode = {ana / dec_mean:.2f} (target >= 0.5)")
     print("analyze ms per frame by stage: " + ", ".join(f"{k} {v:.2f}" for k, v in stages.items()))
     print("\nper-frame cost of tracking + kinematics + danger (ms):")
-    print("| vehicles | track | kinematics | danger+events | total |")
-    print("|---|---|---|---|---|")
-    for n in (10, 30, 100):
-        c = per_frame_cost(cal, n)
-        print(f"| {n} | {c['track']:.2f} | {c['kinematics']:.2f} | {c['danger']:.2f} | {c['total']:.2f} |")
+    _print_costs(cal)
 
 
 if __name__ == "__main__":

@@ -1,0 +1,30 @@
+"""The per-frame cost benchmark's workload: steady flow, vehicles leaving and coming back as new tracks."""
+
+from __future__ import annotations
+
+import numpy as np
+
+import bench.pipeline as bp
+from service.synth.scenes import make_scene
+from service.tracking import Tracker
+
+
+def test_per_frame_cost_times_a_steady_flow_with_new_tracks(monkeypatch) -> None:
+    cal = make_scene("steady", seed=7).camera.calibration()
+    ids: set[int] = set()
+    real_update = Tracker.update
+
+    def watch(self: Tracker, *a, **k):
+        tracks = real_update(self, *a, **k)
+        ids.update(tr.id for tr in tracks)
+        return tracks
+
+    monkeypatch.setattr(Tracker, "update", watch)
+    out = bp.per_frame_cost(cal, 8, frames=20)
+    assert set(out) == {"track", "kinematics", "danger", "total", "worst", "startup"}
+    assert all(np.isfinite(v) and v > 0 for v in out.values())
+    assert out["worst"] >= out["total"]
+    assert np.isclose(out["total"], out["track"] + out["kinematics"] + out["danger"])
+    # 8 vehicles on 4 lanes of a 50 m stretch at 22-28 m/s go round at least once before the timed frames:
+    # each comes back as a new vehicle, so the tracker has reported more tracks than there are vehicles.
+    assert len(ids) > 8
