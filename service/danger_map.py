@@ -21,6 +21,7 @@ then by size class.
 
 from __future__ import annotations
 
+import functools
 from dataclasses import dataclass, field
 
 import numpy as np
@@ -115,13 +116,18 @@ def occupancy_windows(
         raise ValueError(
             f"occupancy_windows: expected footprints (M, 4, 2) and cov (M, 2, 2), got {fp.shape}, {cov.shape}"
         )
-    if not np.all(np.isfinite(cov)):
+    if not np.isfinite(cov).all():
         raise ValueError("occupancy_windows: covariances must be finite")
     if m:
         # A filter's covariance can come out slightly asymmetric or indefinite from round-off; a negative
-        # variance would make the Gaussian's transfer function grow without bound, so project onto PSD.
-        ev, vec = np.linalg.eigh(0.5 * (cov + cov.transpose(0, 2, 1)))
-        cov = np.einsum("mij,mj,mkj->mik", vec, np.maximum(ev, 0.0), vec)
+        # variance would make the Gaussian's transfer function grow without bound, so the indefinite
+        # ones (a 2x2 test: both variances and the determinant non-negative) are projected onto PSD.
+        cov = 0.5 * (cov + cov.transpose(0, 2, 1))
+        a, b, d = cov[:, 0, 0], cov[:, 0, 1], cov[:, 1, 1]
+        bad = (a < 0.0) | (d < 0.0) | (a * d < b * b)
+        if bad.any():
+            ev, vec = np.linalg.eigh(cov[bad])
+            cov[bad] = np.einsum("mij,mj,mkj->mik", vec, np.maximum(ev, 0.0), vec)
     c = cfg.cell_m
     cap = int(np.ceil(cfg.max_window_m / c))
     lo, hi = _window_bounds(fp, cov, cfg)
@@ -136,8 +142,7 @@ def occupancy_windows(
     i0 = ilo - slack // 2
     if m == 0:
         return np.zeros((0, rows, cols)), i0
-    ky = np.fft.fftfreq(rows, d=c)[None, :, None]
-    kx = np.fft.rfftfreq(cols, d=c)[None, None, :]
+    ky, kx = _frequencies(rows, cols, c)
     sxx, sxy, syy = (
         cov[:, 0, 0][:, None, None],
         0.5 * (cov[:, 0, 1] + cov[:, 1, 0])[:, None, None],
@@ -147,7 +152,7 @@ def occupancy_windows(
     # frequencies (cheaper); correlated, it must be one exponential of the whole (non-positive) quadratic
     # form: factored, the cross term alone can overflow where the axis terms underflow (0 x inf = NaN).
     spec = _raster_spectra(fp, i0, rows, cols, c)
-    if np.any(sxy != 0.0):
+    if (sxy != 0.0).any():
         spec *= np.exp(-2.0 * np.pi**2 * (syy * ky**2 + sxx * kx**2 + 2.0 * sxy * (ky * kx)))
     else:
         spec *= np.exp(-2.0 * np.pi**2 * syy * ky**2) * np.exp(-2.0 * np.pi**2 * sxx * kx**2)
@@ -159,13 +164,22 @@ def occupancy_windows(
     return p, i0
 
 
+@functools.lru_cache(maxsize=64)
+def _frequencies(rows: int, cols: int, c: float) -> tuple[np.ndarray, np.ndarray]:
+    """The window's frequencies (ky (1, rows, 1), kx (1, 1, cols // 2 + 1)), read-only: a few sizes recur."""
+    ky = np.fft.fftfreq(rows, d=c)[None, :, None]
+    kx = np.fft.rfftfreq(cols, d=c)[None, None, :]
+    ky.flags.writeable = kx.flags.writeable = False
+    return ky, kx
+
+
 def _strictly_convex(fp: np.ndarray) -> np.ndarray:
     """Whether each quadrangle (M, 4, 2) turns the same way, not straight, at all four corners."""
     nxt = [1, 2, 3, 0]
     e = fp[:, nxt] - fp
     en = e[:, nxt]
     turn = e[:, :, 0] * en[:, :, 1] - e[:, :, 1] * en[:, :, 0]
-    return np.all(turn > 0, axis=1) | np.all(turn < 0, axis=1)
+    return (turn.min(axis=1) > 0) | (turn.max(axis=1) < 0)
 
 
 def _raster_band(
@@ -180,7 +194,7 @@ def _raster_band(
     whole-window test finds.  None for degenerate or non-convex quadrangles, where that fails.
     """
     m = len(fp)
-    if m == 0 or not np.all(_strictly_convex(fp)):
+    if m == 0 or not _strictly_convex(fp).all():
         return None
     pad = 2
     blo = np.floor(fp.min(axis=1) / c).astype(np.int64) - i0 - pad  # window-local cell (ix, iy)
@@ -188,8 +202,8 @@ def _raster_band(
     bw, bh = (bhi - blo).max(axis=0)
     if bw >= cols or bh >= rows:
         return None
-    ox = np.clip(blo[:, 0], 0, cols - bw)
-    oy = np.clip(blo[:, 1], 0, rows - bh)
+    ox = np.minimum(np.maximum(blo[:, 0], 0), cols - bw)  # np.clip, without its overhead
+    oy = np.minimum(np.maximum(blo[:, 1], 0), rows - bh)
     # Same cell-centre arithmetic as the whole-window test, (integer index + 0.5) * c.
     cx = ((i0[:, 0:1] + ox[:, None] + np.arange(bw)[None, :] + 0.5) * c)[:, None, :]  # (M, 1, bw)
     cy = ((i0[:, 1:2] + oy[:, None] + np.arange(bh)[None, :] + 0.5) * c)[:, :, None]  # (M, bh, 1)
@@ -258,41 +272,50 @@ class _Windows:
         return self.values[self.base[k] + r * self.cols[k] + c]
 
 
-_SPLIT_CELLS = 1 << 18  # fewer cells than this in all (2 MB): one batch, whatever the padding costs
+# One more `occupancy_windows` call costs about what blurring this many more cells does (its fixed
+# numpy and FFT set-up against the FFTs' cost per cell; both scale alike with the machine's speed).
+_CALL_CELLS = 1 << 14
 
 
 def _occupancy(fp: np.ndarray, cov: np.ndarray, cfg: DangerConfig) -> _Windows:
     """`occupancy_windows` of every candidate, in batches of similar window size.
 
     One batch pads every window to the largest; one young track's wide covariance then makes all
-    windows of the frame large.  When that padding would more than double the cells (and they are
-    many), windows are batched by the power-of-two class of their own size instead.  A window's
-    values depend on its size only through the Gaussian's periodic wrap and its Nyquist term, as they
-    already did through the frame's largest window: negligible beyond a cell or two of spread.
+    windows of the frame large.  So windows are batched by the power-of-two class of their own size
+    whenever the cells that saves outweigh the extra calls (`_CALL_CELLS` each).  A window's values
+    depend on its size only through the Gaussian's periodic wrap and its Nyquist term, as they
+    already did through the frame's largest window: on the synthetic suite the frame's highest danger
+    moved by 1e-4 or more in 59 of 6000 frames, at most by 0.003 (wide, capped windows after a
+    crash), and no alert changed.
     """
     m = len(fp)
     c = cfg.cell_m
     cap = int(np.ceil(cfg.max_window_m / c))
-    if m * cap * cap <= _SPLIT_CELLS:  # few windows: never worth splitting
-        padded = need = None
-    else:
+    key = inv = None
+    if m > 1:
         lo, hi = _window_bounds(fp, cov, cfg)
         need = np.minimum(np.floor(hi / c).astype(np.int64) - np.floor(lo / c).astype(np.int64) + 1, cap)
-        padded = m * int(need[:, 0].max()) * int(need[:, 1].max())
-    if need is None or padded <= _SPLIT_CELLS or padded <= 2 * int(need.prod(axis=1).sum()):
+        cls = np.ceil(np.log2(np.maximum(need, 1))).astype(np.int64)
+        key, inv = np.unique(cls[:, 0] * 64 + cls[:, 1], return_inverse=True)
+        if len(key) > 1:
+            big = np.zeros((len(key), 2), dtype=np.int64)
+            np.maximum.at(big, inv, need)
+            per_class = int((np.bincount(inv) * big[:, 0] * big[:, 1]).sum())
+            padded = m * int(need[:, 0].max()) * int(need[:, 1].max())
+            if padded - per_class <= (len(key) - 1) * _CALL_CELLS:
+                key = None
+    if key is None or len(key) == 1:
         p, i0 = occupancy_windows(fp, cov, cfg)
         _, rows, cols = p.shape
         return _Windows(
             p.reshape(-1), np.arange(m) * (rows * cols), np.full(m, rows), np.full(m, cols), i0.astype(np.int64), p
         )
-    cls = np.ceil(np.log2(np.maximum(need, 1))).astype(np.int64)
-    key = cls[:, 0] * 64 + cls[:, 1]
     parts, base = [], np.zeros(m, dtype=np.int64)
     rows_k, cols_k = np.zeros(m, dtype=np.int64), np.zeros(m, dtype=np.int64)
     i0_k = np.zeros((m, 2), dtype=np.int64)
     start = 0
-    for kk in np.unique(key).tolist():
-        sel = np.nonzero(key == kk)[0]
+    for kk in range(len(key)):
+        sel = np.nonzero(inv == kk)[0]
         p, i0 = occupancy_windows(fp[sel], cov[sel], cfg)
         _, rows, cols = p.shape
         base[sel] = start + np.arange(len(sel)) * (rows * cols)

@@ -436,8 +436,8 @@ def test_batch_from_state_places_coasting_vehicles_where_the_filter_expects_them
 def test_windows_batched_by_size_give_the_single_batch_results(monkeypatch):
     # Ten follower/leader pairs closing at 12 m/s (each a crash prediction) on lanes far apart, and two
     # young tracks whose 30 m spreads cover a lane of their own: padding every window to the young
-    # tracks' would more than double a large batch, so the windows are blurred by size class.  The
-    # map must not notice: the same predictions, peaks and contacts as one padded batch.
+    # tracks' would cost far more cells than another call, so the windows are blurred by size class.
+    # The map must not notice: the same predictions, peaks and contacts as one padded batch.
     import service.danger_map as dmod
 
     k = 10
@@ -459,7 +459,7 @@ def test_windows_batched_by_size_give_the_single_batch_results(monkeypatch):
 
     monkeypatch.setattr(dmod, "_occupancy", spy)
     split = danger_map(b)
-    monkeypatch.setattr(dmod, "_SPLIT_CELLS", 1 << 40)
+    monkeypatch.setattr(dmod, "_CALL_CELLS", 1 << 40)
     single = danger_map(b)
     assert batches[0] >= 2 and batches[1] == 1  # by size class, then all padded to the largest
     assert len(split.predictions) == k
@@ -470,6 +470,28 @@ def test_windows_batched_by_size_give_the_single_batch_results(monkeypatch):
     # tail values (danger ~1e-5, a spread of one cell) move with the window's periodic wrap, as they
     # always did with the frame's largest window: equal to 1e-4 absolute, the rest to round-off
     np.testing.assert_allclose(split.peak, single.peak, rtol=1e-6, atol=1e-4)
+
+
+def test_windows_split_by_size_only_when_the_cells_saved_outweigh_the_extra_call(monkeypatch):
+    # A small frame: converged vehicles close to one another and one young track whose spread is metres
+    # wide.  Padding the small windows to its size would blur many times the cells they need: split.
+    # Without the young track (all windows alike) nothing is split.
+    import service.danger_map as dmod
+
+    pos = np.array([[0.0, 0.0], [4.8, 0.0], [0.0, 8.0], [4.8, 8.0], [0.0, 16.0], [4.8, 16.0], [3.0, 3.5]])
+    vel = np.tile([[20.0, 0.0]], (len(pos), 1))
+    fp = np.stack([box_footprint(p, 4.5, 1.8) for p in pos])
+    b = VehicleBatch.from_kinematics(np.arange(1, len(pos) + 1), pos, vel, fp, horizons=[1.0])
+    b.pred_cov[:] = np.eye(2) * 0.3**2
+    b.pred_cov[-1] = np.eye(2) * 4.0**2
+    calls = []
+    real = dmod.occupancy_windows
+    monkeypatch.setattr(dmod, "occupancy_windows", lambda *a, **k: calls.append(len(a[0])) or real(*a, **k))
+    danger_map(b)
+    assert len(calls) == 2 and min(calls) == 1  # the young track's window on its own
+    calls.clear()
+    danger_map(b.take(np.arange(len(pos) - 1)))
+    assert len(calls) == 1 and calls[0] >= 4
 
 
 def test_strongly_correlated_wide_covariance_gives_finite_occupancy():
