@@ -170,6 +170,19 @@ class KinematicState:
 
 
 @dataclass
+class FrameMotion:
+    """`RoadKinematics.frame_motion`: of the N vehicles asked for, the K kept ones' motion."""
+
+    keep: np.ndarray  # (N,) bool: which of the asked vehicles have the fixes asked for
+    vel: np.ndarray  # (K, 2) m/s
+    acc: np.ndarray  # (K, 2) m/s^2 (zero for the models that assume none)
+    speed: np.ndarray  # (K,) m/s
+    n_steady: np.ndarray  # (K,) observations since the position last jumped (as in KinematicState)
+    mean: np.ndarray  # (K, H, 2) predicted centres at the horizons asked for
+    cov: np.ndarray  # (K, H, 2, 2) their covariances
+
+
+@dataclass
 class TrackEstimate:
     """Per-time-step estimates for one recorded track (``smooth_track``)."""
 
@@ -580,23 +593,21 @@ class RoadKinematics:
         ids_a = self._last_ids if ids is None else self._check_ids(ids)
         return self._predict_slots(h, self._lookup(ids_a))
 
-    def _kept_slots(self, ids: np.ndarray, min_obs: int) -> tuple[np.ndarray, np.ndarray]:
-        """Slots (N,) of the known vehicles ``ids`` (N,) int64 and which of them have at least ``min_obs`` fixes."""
-        slots = self._lookup(ids)
-        return slots, self._n[slots] >= min_obs
+    def frame_motion(self, ids: np.ndarray, horizons: np.ndarray, min_obs: int = 0) -> FrameMotion:
+        """The motion of the known vehicles ``ids`` (N,) int64 with at least ``min_obs`` fixes.
 
-    def _frame_motion(self, slots: np.ndarray, horizons: np.ndarray) -> tuple[np.ndarray, ...]:
-        """Velocity, acceleration, speed, fixes since the last jump and ``predict(horizons)`` of ``slots``.
-
-        What a frame's `VehicleBatch` takes: the numbers of `state` and `predict`, without a second
-        id lookup and without the state's other (copied) fields.
+        What a frame's `VehicleBatch` takes: the numbers of `state` and `predict` (at ``horizons``)
+        from one id lookup, without the state's other (copied) fields.
         """
+        slots = self._lookup(ids)
+        keep = self._n[slots] >= min_obs
+        slots = slots[keep]
         mean, cov = self._predict_slots(_check_horizons(horizons), slots)
         x = self._x[slots]
         vel = x[:, 2:4].copy()
         acc = x[:, 4:6].copy() if self._S == 6 else np.zeros_like(vel)
         speed = np.hypot(vel[:, 0], vel[:, 1])
-        return vel, acc, speed, self._n[slots] - self._n_at_jump[slots], mean, cov
+        return FrameMotion(keep, vel, acc, speed, self._n[slots] - self._n_at_jump[slots], mean, cov)
 
     def _predict_slots(self, h: np.ndarray, slots: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
         """`predict` of checked horizons h (H,) for the vehicles in ``slots``."""

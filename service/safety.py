@@ -200,10 +200,13 @@ def batch_from_state(
     if rel.shape != (n, 4, 2):
         raise ValueError(f"batch_from_state: footprint_rel must have shape ({n}, 4, 2) for {n} ids, got {rel.shape}")
     cls = np.asarray(classes, dtype=str).reshape(-1)
+    if cls.shape != (n,):
+        raise ValueError(f"batch_from_state: classes must name the {n} ids' classes, got {cls.shape[0]} names")
     # The kept vehicles' state and prediction from one id lookup (the numbers of `state` and `predict`).
-    slots, keep = kin._kept_slots(ids_a, min_obs) if n else (None, np.zeros(0, dtype=bool))
+    motion = kin.frame_motion(ids_a, np.concatenate([[0.0], hz]), min_obs) if n else None
+    keep = motion.keep if motion is not None else np.zeros(0, dtype=bool)
     ids_a, rel, cls = ids_a[keep], rel[keep], cls[keep]
-    if len(ids_a) == 0:
+    if motion is None or len(ids_a) == 0:
         return VehicleBatch(
             ids=ids_a,
             cls=np.zeros(0, dtype=str),
@@ -217,21 +220,21 @@ def batch_from_state(
             horizons=hz,
             n_obs=np.zeros(0, dtype=np.int64),
         )
-    vel, acc, speed, n_steady, mean, cov = kin._frame_motion(slots[keep], np.concatenate([[0.0], hz]))
+    vel, mean = motion.vel, motion.mean
     pos = mean[:, 0, :]
     batch = VehicleBatch._trusted(
         ids=ids_a,
         cls=cls,
         pos=pos,
         vel=vel,
-        acc=acc,
-        speed=speed,
+        acc=motion.acc,
+        speed=motion.speed,
         footprint=rel + pos[:, None, :],
         pred_mean=mean[:, 1:],
-        pred_cov=cov[:, 1:],
+        pred_cov=motion.cov[:, 1:],
         horizons=hz,
         # what the safety measures may trust: fixes since the track last jumped onto another blob
-        n_obs=n_steady,
+        n_obs=motion.n_steady,
     )
     # Every array has its dtype and shape by construction: what `__post_init__` would still find
     # wrong is a repeated id, bad horizons or non-finite values (a finite footprint, the centre

@@ -799,8 +799,6 @@ def test_batch_errors_are_unchanged() -> None:
         (ids, rel, cls_names, _H[1:], {}),
         (np.r_[ids, 99], np.zeros((9, 4, 2)), cls_names + ["car"], _H[1:], {}),  # an unknown id
         (ids, rel[:7], cls_names, _H[1:], {}),  # footprints of another count
-        (ids, rel, cls_names[:5], _H[1:], {}),  # classes of another count
-        (ids, rel, cls_names[:5], -_H[1:], {}),  # ... and bad horizons
         (np.r_[ids, 3], np.zeros((9, 4, 2)), cls_names + ["car"], _H[1:], {}),  # a repeated id
         (ids, rel, cls_names, np.array([0.5, 0.5, 1.0]), {}),  # not increasing
         (ids, rel, cls_names, np.array([-0.5, 1.0]), {}),  # negative
@@ -808,12 +806,23 @@ def test_batch_errors_are_unchanged() -> None:
         (ids, rel, cls_names, np.array([0.5, np.inf]), {}),  # inf
         (ids, rel, cls_names, np.zeros(0), {}),  # no horizons
         (ids, nan_rel, cls_names, _H[1:], {}),  # a non-finite footprint
-        (ids, rel, cls_names, -_H[1:], {"min_obs": 10**6}),  # nobody kept: the batch's own check
         (ids, rel, cls_names, _H[1:], {"min_obs": 6}),  # a vehicle left out
         (ids[:0], rel[:0], [], _H[1:], {}),
-        (ids[:0], rel[:0], ["car"], _H[1:], {}),
         (ids.reshape(2, 4), rel, np.array(cls_names).reshape(4, 2), _H[1:], {}),
     ]
+    # Deliberate changes since the frozen copy: a class list of another count is refused in words
+    # (it was an IndexError from the boolean mask, whatever the horizons), and bad horizons are
+    # refused by the kinematics' check even when no vehicle has the fixes asked for.
+    for c, h in ((cls_names[:5], _H[1:]), (cls_names[:5], -_H[1:])):
+        assert _raised(_old_batch_from_state, old, ids, rel, c, h)[0] == "IndexError"
+        with pytest.raises(ValueError, match="classes must name the 8 ids' classes, got 5 names"):
+            batch_from_state(new, ids, rel, c, h)
+    assert _raised(_old_batch_from_state, old, ids[:0], rel[:0], ["car"], _H[1:]) is None  # (it was let through)
+    with pytest.raises(ValueError, match="classes must name the 0 ids' classes, got 1 names"):
+        batch_from_state(new, ids[:0], rel[:0], ["car"], _H[1:])
+    # as when vehicles are kept: horizon 0 is checked with the rest
+    nobody = _raised(batch_from_state, new, ids, rel, cls_names, -_H[1:], min_obs=10**6)
+    assert nobody == _raised(new.predict, np.concatenate([[0.0], -_H[1:]]))
     for a, r, c, h, kw in cases:
         got, want = (
             _raised(batch_from_state, new, a, r, c, h, **kw),
