@@ -434,6 +434,34 @@ def _kf_step(
     return xn, Pn, xp, Pp, loglik, d2_raw
 
 
+def _stop_times(x: np.ndarray) -> np.ndarray:
+    """When each constant-acceleration state x (..., 6) brakes to rest: inf unless it decelerates.
+
+    Braking is acceleration against the velocity; the speed along the direction of travel
+    ``|v| + (a . v/|v|) t`` reaches zero at ``t = -|v|^2 / (a . v)``.
+    """
+    v0, v1, a0, a1 = x[..., 2], x[..., 3], x[..., 4], x[..., 5]
+    av = a0 * v0 + a1 * v1
+    braking = av < 0.0
+    return np.where(braking, -(v0 * v0 + v1 * v1) / np.where(braking, av, -1.0), np.inf)
+
+
+def _stop_at_rest(x: np.ndarray, he: np.ndarray, mean: np.ndarray) -> np.ndarray:
+    """Constant-acceleration predicted centres ``mean`` (N,H,2) of states x (N,6) at horizons he (N,H)
+    that stay where the vehicle comes to rest, instead of backing up along the parabola past its vertex.
+
+    A braking vehicle stops; the model's constant deceleration would reverse it (a stopped vehicle that
+    coasts for seconds, unseen, would drive off backwards).  Rows that do not stop by ``he`` are kept.
+    """
+    ts = _stop_times(x)  # (N,)
+    past = he > ts[:, None]
+    if not past.any():
+        return mean
+    t = np.where(np.isfinite(ts), ts, 0.0)[:, None]
+    rest = x[:, :2] + x[:, 2:4] * t + 0.5 * x[:, 4:6] * t * t  # (N, 2)
+    return np.where(past[..., None], rest[:, None, :], mean)
+
+
 def _check_horizons(horizons: Sequence[float] | np.ndarray) -> np.ndarray:
     """Prediction horizons (H,) s, checked finite and >= 0 (one at a time: a few numbers, numpy's per-call cost)."""
     h = np.asarray(horizons, dtype=float).reshape(-1)
@@ -660,7 +688,9 @@ class RoadKinematics:
             G = _sandwich(Fp.reshape(J, 2 * nh, S), Pj).reshape(J, n, nh, 2, nh, 2)
             hh = np.arange(nh)
             cov = G[:, :, hh, :, hh, :].transpose(1, 2, 0, 3, 4)  # same horizon: (J,N,H,2,2)
-            return mean, _sym(cov + Q[:, :, :2, :2].transpose(1, 0, 2, 3)[:, None])
+            return self._rest(xj, np.broadcast_to(age[0] + h, (n, nh)), mean), _sym(
+                cov + Q[:, :, :2, :2].transpose(1, 0, 2, 3)[:, None]
+            )
         # The tables of the distinct ages' horizons (a frame's coasting vehicles share a few ages):
         # entry by entry each step's own matrices, without sorting all N*H steps.
         ua, ia = _unique_steps(age)
@@ -673,7 +703,21 @@ class RoadKinematics:
         B = ((Fv @ Pj) @ np.swapaxes(Fv, -1, -2)).reshape(J, n, nh, 2, nh, 2)
         hh = np.arange(nh)
         cov = B[:, :, hh, :, hh, :].transpose(1, 2, 0, 3, 4)  # (J,N,H,2,2)
+        mean = self._rest(xj, age[:, None] + h[None, :], mean)
         return mean, _sym(cov + Q[:, :, :2, :2].transpose(1, 0, 2, 3).reshape(J, n, nh, 2, 2))
+
+    def _rest(self, xj: np.ndarray, he: np.ndarray, mean: np.ndarray) -> np.ndarray:
+        """`_stop_at_rest` on the constant-acceleration mode of ``mean`` (J,N,H,2): the IMM's second, the CA model's."""
+        j = {"imm": 1, "ca": 0}.get(self.config.model)
+        if j is None:
+            return mean
+        mj = mean[j]
+        rested = _stop_at_rest(xj[j], he, mj)
+        if rested is mj:
+            return mean
+        mean = mean.copy()
+        mean[j] = rested
+        return mean
 
     def _predict_full(self, slots: np.ndarray, he: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
         """Full-state prediction (N,S), (N,S,S) of Kalman-model vehicles over horizons he (N,)."""

@@ -50,8 +50,42 @@ def test_constant_acceleration_model_recovers_acceleration() -> None:
         st = kin.update([1], t[k], pos[k : k + 1])
     np.testing.assert_allclose(st.acc[0], a, atol=1e-2)
     np.testing.assert_allclose(st.vel[0], v0 + a * t[-1], atol=1e-2)
-    mean, _ = kin.predict([0.5])
-    np.testing.assert_allclose(mean[0, 0], v0 * (t[-1] + 0.5) + 0.5 * a * (t[-1] + 0.5) ** 2, atol=5e-3)
+    mean, _ = kin.predict([0.2, 0.5, 1.0])
+    np.testing.assert_allclose(mean[0, 0], v0 * (t[-1] + 0.2) + 0.5 * a * (t[-1] + 0.2) ** 2, atol=5e-3)
+    # 2.3 m/s left at 7 m/s^2: it stops about 0.4 s later and stays there; the parabola would
+    # take it back 0.3 m by +0.5 s and 4 m by +1 s.
+    np.testing.assert_array_equal(mean[0, 1], mean[0, 2])
+    assert mean[0, 0, 0] < mean[0, 1, 0] < mean[0, 0, 0] + 0.5
+
+
+@pytest.mark.parametrize("model", ["imm", "ca"])
+def test_a_braking_vehicle_that_coasts_unseen_stops_instead_of_backing_up(model: str) -> None:
+    # Vehicle 1 brakes from 12 m/s at 6 m/s^2 (x = 12 t - 3 t^2: at rest at x = 12 m from t = 2 s) and
+    # is lost from view at t = 1.48 s with 3.1 m/s left; vehicle 2 cruises and keeps the clock going.
+    # The parabola would take vehicle 1 back to x = 0 by t = 4 s.
+    from service.safety import batch_from_state
+
+    kin = RoadKinematics(KinematicsConfig(model=model))
+    rel = np.zeros((2, 4, 2))
+    hz = np.array([0.5, 1.0, 2.0])
+    x_last = 0.0
+    for k in range(88):
+        t = k * 0.04
+        ids, xy = [2], [[10.0 + 20.0 * t, 5.0]]
+        if k <= 37:
+            ids, xy = [1, 2], [[12.0 * t - 3.0 * t * t, 0.0], *xy]
+        kin.update(ids, t, np.array(xy))
+        b = batch_from_state(kin, [1, 2], rel, ["car", "car"], hz)
+        x_now, x_pred = b.pos[0, 0], b.pred_mean[0, :, 0]
+        # never backing up: not now, nor at any horizon
+        assert x_now >= x_last - 1e-9 and np.all(np.diff(np.r_[x_now, x_pred]) >= -1e-9)
+        if model == "ca" and k > 37:  # the CA model alone: at rest, where it stopped
+            assert np.all(x_pred <= 12.3)
+            if t > 2.2:
+                assert abs(x_now - 12.0) < 0.3
+        x_last = x_now
+    if model == "imm":  # the mixture's steady mode, that it may go on at 3 m/s, is held: it creeps on
+        assert 12.0 - 0.3 < x_now < 12.0 + 2 * 3.1
 
 
 @pytest.mark.parametrize(("model", "bound"), [("smooth", 0.7), ("cv", 0.4), ("ca", 0.4), ("imm", 0.4)])

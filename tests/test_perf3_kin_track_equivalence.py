@@ -192,7 +192,9 @@ class _OldKinematics(RoadKinematics):
             return self._smooth_predict(slots, he)
         if not self._imm:
             F, Q = _full_mats(he.reshape(-1), self.config.order, self.config.process_density(), period=nh)
-            return self._gauss_predict(self._x[slots], self._P[slots], F, Q, n, nh)
+            mean, cov = self._gauss_predict(self._x[slots], self._P[slots], F, Q, n, nh)
+            # (since frozen: braking constant-acceleration modes stop at rest, `RoadKinematics._rest`)
+            return self._rest(self._x[slots][None], he, mean[None])[0], cov
         # IMM: moment-matched mixture of the two modes' predictions (mode probabilities held).
         first = self._n[slots] < 2  # one observation: the combined prior is the whole story
         # Both modes in one batch (rows :n steady, n: manoeuvre): the rows are independent.
@@ -208,6 +210,7 @@ class _OldKinematics(RoadKinematics):
                 for j in (0, 1)
             ]
             m_j, c_j = np.concatenate([m for m, _ in parts]), np.concatenate([cv for _, cv in parts])
+        m_j = self._rest(xj, he, m_j.reshape(2, n, nh, 2)).reshape(2 * n, nh, 2)  # (since frozen, as above)
         mu = np.where(first[:, None], np.array([1.0, 0.0]), self._mu[slots])[:, None, :, None]  # (N,1,2,1)
         M = m_j.reshape(2, n, nh, 2).transpose(1, 2, 0, 3)  # (N,H,2modes,2)
         mean = (mu * M).sum(2)

@@ -304,6 +304,8 @@ class _OldKinematics(RoadKinematics):
             G = _sandwich(Fp.reshape(J, 2 * nh, S), Pj).reshape(J, n, nh, 2, nh, 2)
             hh = np.arange(nh)
             cov = G[:, :, hh, :, hh, :].transpose(1, 2, 0, 3, 4)  # same horizon: (J,N,H,2,2)
+            # (since frozen: braking constant-acceleration modes stop at rest, `RoadKinematics._rest`)
+            mean = self._rest(xj, np.broadcast_to(age[0] + h, (n, nh)), mean)
             return mean, _sym(cov + Q[:, :, :2, :2].transpose(1, 0, 2, 3)[:, None])
         u, inv = _unique_steps((age[:, None] + h[None, :]).reshape(-1), nh)
         F, Q = _mode_mats(u, self.config)
@@ -314,6 +316,7 @@ class _OldKinematics(RoadKinematics):
         B = ((Fv @ Pj) @ np.swapaxes(Fv, -1, -2)).reshape(J, n, nh, 2, nh, 2)
         hh = np.arange(nh)
         cov = B[:, :, hh, :, hh, :].transpose(1, 2, 0, 3, 4)  # (J,N,H,2,2)
+        mean = self._rest(xj, age[:, None] + h[None, :], mean)  # (since frozen, as above)
         return mean, _sym(cov + Q[:, :, :2, :2].transpose(1, 0, 2, 3).reshape(J, n, nh, 2, 2))
 
     def _imm_step(self, slots: np.ndarray, dt: np.ndarray, z: np.ndarray, R: np.ndarray) -> None:
