@@ -14,9 +14,9 @@ without the cancellation of the difference form where the danger is tiny. Only v
 windows overlap another's can make danger, so only they are rasterised: the cost follows the close
 pairs, not the traffic. For the same reason a two-vehicle group's danger is evaluated only where its
 two windows intersect, and a footprint's raster only around its bounding box; both give exactly the
-numbers the whole windows would. Windows are blurred in one batch padded to the largest, unless that
-padding would more than double a large batch (young tracks' wide covariances beside sharp ones):
-then by size class.
+numbers the whole windows would. Windows are blurred in one batch padded to the largest, unless the
+padding costs more than the extra calls of batching them by size class (a young track's wide
+covariance beside sharp ones): then by size class.
 """
 
 from __future__ import annotations

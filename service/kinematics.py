@@ -673,7 +673,8 @@ class RoadKinematics:
     ) -> tuple[np.ndarray, np.ndarray]:
         """Predicted centre means (J,N,H,2) and covariances (J,N,H,2,2) of the J mode states xj, Pj.
 
-        The numbers of `_gauss_predict` at the effective horizons ``age[:, None] + h``.  When every
+        The numbers of `_gauss_predict` at the effective horizons ``age[:, None] + h`` (with the
+        constant-acceleration mode's braking vehicles held where they come to rest, `_rest`).  When every
         vehicle was seen at the same time (the usual frame) they share one set of horizons: the
         position rows of F of all modes and horizons are stacked into one (J*2H,S) matrix and each
         product of ``F P Fᵀ`` is one matrix product for all vehicles and modes (the wanted 2x2
