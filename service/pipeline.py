@@ -72,6 +72,13 @@ class PipelineConfig:
     switch_sigmas: float = 5.0
     switch_fixes: int = 2
     switch_hold_s: float = 0.5
+    # A vehicle tracked in the picture but not measured (cut by the frame's edge, in an unsplit blob,
+    # missed for a few frames) coasts on the road.  It is reported only while its road estimate
+    # projects into its image box grown by this many box sizes on each side: once the two disagree
+    # (a stopped car coasting on at its last speed, a track that took another vehicle's blob), the
+    # camera contradicts the estimate and the vehicle is left out until it is measured again.
+    # None: always reported.
+    coast_box_margin: float | None = 1.0
 
 
 def _noise_cov(noise: list[np.ndarray]) -> np.ndarray:
@@ -346,9 +353,35 @@ class CameraPipeline:
         cls_of = {tr.id: tr.cls for tr in tracks}
         rel = np.stack([self.records[i].footprint_rel for i in report.tolist()]) if report.size else np.zeros((0, 4, 2))
         classes = [cls_of[i] for i in report.tolist()]
-        return batch_from_state(
+        batch = batch_from_state(
             self.kinematics, report, rel, classes, self.horizons, min_obs=self.config.min_report_obs
         )
+        return self._seen_where_estimated(batch, tracks, measured)
+
+    def _seen_where_estimated(
+        self, batch: VehicleBatch, tracks: list[Track], measured: dict[int, tuple[np.ndarray, np.ndarray]]
+    ) -> VehicleBatch:
+        """``batch`` without the unmeasured vehicles whose image box contradicts their road estimate
+        (`coast_box_margin`)."""
+        grow = self.config.coast_box_margin
+        if grow is None or not len(batch):
+            return batch
+        seen = {tr.id: tr.box for tr in tracks}  # (a coasting track's box is the image tracker's own course)
+        check = np.array([k for k, i in enumerate(batch.ids.tolist()) if i in seen and i not in measured], dtype=int)
+        if check.size == 0:
+            return batch
+        p = road_to_image(self.cal, batch.pos[check])
+        b = np.stack([seen[i] for i in batch.ids[check].tolist()])
+        w, h = b[:, 2] - b[:, 0], b[:, 3] - b[:, 1]
+        # (a point behind the camera projects to NaN: outside)
+        inside = (np.abs(p[:, 0] - (b[:, 0] + b[:, 2]) / 2) <= (0.5 + grow) * w) & (
+            np.abs(p[:, 1] - (b[:, 1] + b[:, 3]) / 2) <= (0.5 + grow) * h
+        )
+        if inside.all():
+            return batch
+        keep = np.ones(len(batch), dtype=bool)
+        keep[check[~inside]] = False
+        return batch.take(np.nonzero(keep)[0])
 
     def _update_kinematics(self, ids: np.ndarray, t: float, xy: np.ndarray, noise: list[np.ndarray]) -> None:
         # Plain fixes carry per-axis stds, merged-blob fixes full covariances; one call takes both.

@@ -1,0 +1,56 @@
+"""What the pipeline reports of vehicles it sees but cannot measure (cut by the frame's edge)."""
+
+from __future__ import annotations
+
+import json
+from pathlib import Path
+
+import numpy as np
+import pytest
+
+from service.analyze import analyze_video
+from service.calibration_file import load_calibration
+from service.detect.base import make_detector
+from service.pipeline import PipelineConfig
+from service.synth.render import render_scene
+from service.synth.scenes import make_scene
+
+
+@pytest.fixture(scope="module")
+def edge_stop(tmp_path_factory: pytest.TempPathFactory) -> Path:
+    # A breakdown at the near end of the view, on the side of an oncoming lane: the car stops with
+    # 40 % of it in the picture, at the left edge, and a faster car passing it takes its blob over.
+    scene = tmp_path_factory.mktemp("edge_stop")
+    spec = make_scene("stopped", seed=1, duration=14.0, width=960, height=540, event_place=0.04, event_heading="coming")
+    render_scene(spec, scene, progress=False)
+    return scene
+
+
+def _ghost_frames(scene: Path, out: Path, config: PipelineConfig) -> list[tuple[int, int, float]]:
+    """(frame, id, metres) of reported vehicles more than 10 m from every vehicle in view in the last
+    0.5 s (a track that lost its vehicle at the frame's edge is reported for 5 more frames)."""
+    cal = load_calibration(scene / "calibration.json")
+    analyze_video(scene / "video.mp4", cal, make_detector("motion"), out, config)
+    truth = json.loads((scene / "truth.json").read_text())
+    at: dict[int, list[tuple[float, float]]] = {}
+    for v in truth["vehicles"]:
+        for f, x, y in zip(v["frame"], v["x_m"], v["y_m"], strict=True):
+            at.setdefault(f, []).append((x, y))
+    ghosts = []
+    for line in (out / "states.jsonl").read_text().splitlines():
+        st = json.loads(line)
+        recent = [p for f in range(st["frame"] - 12, st["frame"] + 1) for p in at.get(f, [])]
+        true = np.array(recent or [(np.inf, np.inf)])
+        for v in st["vehicles"]:
+            d = float(np.min(np.hypot(true[:, 0] - v["x_m"], true[:, 1] - v["y_m"])))
+            if d > 10.0:
+                ghosts.append((st["frame"], v["id"], d))
+    return ghosts
+
+
+def test_a_coasting_vehicle_the_camera_contradicts_is_not_reported(edge_stop: Path, tmp_path: Path) -> None:
+    # Unchecked, the track that took the stopped car's still blob coasts on the road at the other
+    # car's 98 km/h, for seconds, to 100 m behind the camera.
+    unchecked = _ghost_frames(edge_stop, tmp_path / "unchecked", PipelineConfig(coast_box_margin=None))
+    assert len(unchecked) > 50 and max(d for *_, d in unchecked) > 50.0
+    assert _ghost_frames(edge_stop, tmp_path / "checked", PipelineConfig()) == []
