@@ -286,7 +286,7 @@ def _occupancy(fp: np.ndarray, cov: np.ndarray, cfg: DangerConfig) -> _Windows:
     depend on its size only through the Gaussian's periodic wrap and its Nyquist term, as they
     already did through the frame's largest window: on the synthetic suite the frame's highest danger
     moved by 1e-4 or more in 59 of 6000 frames, at most by 0.003 (wide, capped windows after a
-    crash), and no alert changed.
+    crash), and no alert came or went (a few severities moved in the fifth digit).
     """
     m = len(fp)
     c = cfg.cell_m
