@@ -137,6 +137,8 @@ class CameraPipeline:
         self._reported = [int(np.argmin(np.abs(self.horizons - h))) for h in REPORTED_HORIZONS]
         self._frame_size: tuple[int, int] | None = None
         self._kin_t: float | None = None  # time of the last kinematics update
+        # The known vehicles' centres predicted to this frame's time, by id: (index, mean, cov).
+        self._now: tuple[dict[int, int], np.ndarray, np.ndarray] | None = None
 
     def process(self, frame: np.ndarray, t: float, frame_idx: int) -> FrameResult:
         timing: dict[str, float] = {}
@@ -150,6 +152,7 @@ class CameraPipeline:
 
         h, w = frame.shape[:2]
         self._frame_size = (w, h)
+        self._now = None  # (the kinematics move on each frame)
         dets = self.detector.detect(frame, t)
         dets, fully_visible = filter_detections(dets, (w, h), self.config.roi, self.config.filters)
         dets, fully_visible, parts = self._split_merged(dets, fully_visible, t)
@@ -192,8 +195,7 @@ class CameraPipeline:
         ]
         if len(ids) < 2:
             return dets, fully_visible, {}
-        mean, pcov = self.kinematics.predict([max(t - self._kin_t, 0.0)], np.asarray(ids, dtype=np.int64))
-        centres, pcov = mean[:, 0], pcov[:, 0]
+        centres, pcov = self._predicted_now(np.asarray(ids, dtype=np.int64), t)
         # Each vehicle's last 3D box, about its footprint centre (corners, metres).
         bounds = np.stack([self.records[i].box3d.bounds for i in ids])
         rel = road_corners_m(self.cal, bounds)
@@ -362,26 +364,40 @@ class CameraPipeline:
         self, batch: VehicleBatch, tracks: list[Track], measured: dict[int, tuple[np.ndarray, np.ndarray]]
     ) -> VehicleBatch:
         """``batch`` without the unmeasured vehicles whose image box contradicts their road estimate
-        (`coast_box_margin`)."""
+        (`coast_box_margin`); each kept vehicle's record gets the image point of its centre."""
+        if not len(batch):
+            return batch
+        contact = road_to_image(self.cal, batch.pos)  # (a point behind the camera projects to NaN)
         grow = self.config.coast_box_margin
-        if grow is None or not len(batch):
-            return batch
         seen = {tr.id: tr.box for tr in tracks}  # (a coasting track's box is the image tracker's own course)
-        check = np.array([k for k, i in enumerate(batch.ids.tolist()) if i in seen and i not in measured], dtype=int)
-        if check.size == 0:
-            return batch
-        p = road_to_image(self.cal, batch.pos[check])
-        b = np.stack([seen[i] for i in batch.ids[check].tolist()])
-        w, h = b[:, 2] - b[:, 0], b[:, 3] - b[:, 1]
-        # (a point behind the camera projects to NaN: outside)
-        inside = (np.abs(p[:, 0] - (b[:, 0] + b[:, 2]) / 2) <= (0.5 + grow) * w) & (
-            np.abs(p[:, 1] - (b[:, 1] + b[:, 3]) / 2) <= (0.5 + grow) * h
-        )
-        if inside.all():
-            return batch
-        keep = np.ones(len(batch), dtype=bool)
-        keep[check[~inside]] = False
-        return batch.take(np.nonzero(keep)[0])
+        ids = batch.ids.tolist()
+        check = np.array([k for k, i in enumerate(ids) if i in seen and i not in measured], dtype=int)
+        if grow is not None and check.size:
+            p = contact[check]
+            b = np.stack([seen[ids[k]] for k in check.tolist()])
+            w, h = b[:, 2] - b[:, 0], b[:, 3] - b[:, 1]
+            inside = (np.abs(p[:, 0] - (b[:, 0] + b[:, 2]) / 2) <= (0.5 + grow) * w) & (
+                np.abs(p[:, 1] - (b[:, 1] + b[:, 3]) / 2) <= (0.5 + grow) * h
+            )
+            if not inside.all():
+                keep = np.ones(len(batch), dtype=bool)
+                keep[check[~inside]] = False
+                batch, contact = batch.take(np.nonzero(keep)[0]), contact[keep]
+        for i, c in zip(batch.ids.tolist(), contact, strict=True):
+            self.records[i].contact_px = c
+        return batch
+
+    def _predicted_now(self, ids: np.ndarray, t: float) -> tuple[np.ndarray, np.ndarray]:
+        """Centres (N,2) and covariances (N,2,2) of the known vehicles ``ids`` predicted to ``t``, a frame
+        after the last kinematics update: one prediction of every known vehicle a frame, shared by the
+        blob splitting and the id-switch test (the kinematics do not change in between)."""
+        if self._now is None:
+            known = self.kinematics.ids
+            mean, cov = self.kinematics.predict([max(t - self._kin_t, 0.0)], known)
+            self._now = ({i: k for k, i in enumerate(known.tolist())}, mean[:, 0], cov[:, 0])
+        index, mean, cov = self._now
+        rows = np.array([index[i] for i in ids.tolist()], dtype=np.int64)
+        return mean[rows], cov[rows]
 
     def _update_kinematics(self, ids: np.ndarray, t: float, xy: np.ndarray, noise: list[np.ndarray]) -> None:
         # Plain fixes carry per-axis stds, merged-blob fixes full covariances; one call takes both.
@@ -406,11 +422,11 @@ class CameraPipeline:
         ids = np.array([i for i in measured if i in known], dtype=np.int64)
         if ids.size == 0:
             return {}
-        mean, cov = self.kinematics.predict(np.array([t - self._kin_t]), ids)
+        mean, cov = self._predicted_now(ids, t)
         xy = np.stack([measured[i][0] for i in ids.tolist()])
         R = _noise_cov([measured[i][1] for i in ids.tolist()])
-        d = xy - mean[:, 0]
-        m2 = np.einsum("ni,nij,nj->n", d, np.linalg.inv(cov[:, 0] + R), d)
+        d = xy - mean
+        m2 = np.einsum("ni,nij,nj->n", d, np.linalg.inv(cov + R), d)
         far = (np.hypot(d[:, 0], d[:, 1]) > cfg.switch_min_jump_m) & (m2 > cfg.switch_sigmas**2)
         out = {}
         for i, f in zip(ids.tolist(), far.tolist(), strict=True):
@@ -428,10 +444,6 @@ class CameraPipeline:
 
     def _frame_state(self, frame_idx: int, t: float, batch: VehicleBatch, tracks: list[Track]) -> FrameState:
         boxes = {tr.id: tr.box for tr in tracks}
-        if len(batch):
-            contact = road_to_image(self.cal, batch.pos)
-            for i, p in zip(batch.ids.tolist(), contact, strict=True):
-                self.records[i].contact_px = p
         vehicles = [
             VehicleState(
                 id=int(i),
