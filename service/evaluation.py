@@ -43,6 +43,8 @@ CRASH_TYPES = ("crash_predicted", "crash_detected")
 STEADY_SPEED_STD_KMH = 1.0
 # A later estimate this close to the prediction is the prediction: the track had no fix in between.
 SAME_ESTIMATE_M = 1e-6
+# Distance bands (m along the road from the camera's foot) of the fixes' signed range error.
+RANGE_BANDS_M = ((0.0, 30.0), (30.0, 60.0), (60.0, 90.0), (90.0, float("inf")))
 
 
 @dataclass
@@ -61,6 +63,11 @@ class SceneScore:
     speed_err_last_steady: list[float] = field(default_factory=list)
     speed_err_car_steady: list[float] = field(default_factory=list)
     pos_err: list[float] = field(default_factory=list)
+    # signed errors, which the absolute ones hide: km/h per matched frame (+ too fast), and per matched
+    # frame (distance from the camera along the road, range error: + placed farther from the camera than
+    # the truth, footprint length error along the road), all in metres
+    speed_signed: list[float] = field(default_factory=list)
+    range_rows: list[tuple[float, float, float]] = field(default_factory=list)
     pred_err: dict[str, list[float]] = field(default_factory=lambda: defaultdict(list))
     pred_speed_err: dict[str, list[float]] = field(default_factory=lambda: defaultdict(list))
     # the same predictions against the track's own later estimate (no truth needed: the only
@@ -250,6 +257,11 @@ def score_scene(truth_dir: str | Path, analyze_dir: str | Path) -> SceneScore:
         v = by_id[vid]
         sc.speed_err.append(abs(e["speed_kmh"] - v.speed_kmh[k]))
         sc.pos_err.append(float(np.hypot(e["x_m"] - v.x_m[k], e["y_m"] - v.y_m[k])))
+        sc.speed_signed.append(e["speed_kmh"] - v.speed_kmh[k])
+        away = 1.0 if v.x_m[k] >= 0 else -1.0  # x runs along the road from the camera's foot
+        fp = e.get("footprint_m")
+        length_err = float(np.ptp(np.asarray(fp)[:, 0]) - np.ptp(np.asarray(v.footprint_m[k])[:, 0])) if fp else np.nan
+        sc.range_rows.append((abs(v.x_m[k]), away * (e["x_m"] - v.x_m[k]), length_err))
         last[tid] = (e["speed_kmh"], vid)
         ts, xy, spd = series[vid]
         t_now = v.t[k]
@@ -373,6 +385,38 @@ def _stats(values: list[float]) -> dict[str, float | None]:
     }
 
 
+def range_bias(rows: list[tuple[float, float, float]]) -> dict:
+    """Signed range error of the fixes by distance from the camera (rows: distance, range error, length error).
+
+    ``bands``: the median range and footprint-length errors in each of `RANGE_BANDS_M`; ``scale``: the
+    least-squares slope of the range error over the distance.  A position error that grows with the
+    distance, as a scale error does, biases every speed by that fraction: a scale of -0.015 reads 100 km/h
+    as about 98.5, which no filtering removes.
+    """
+    a = np.asarray(rows, dtype=np.float64).reshape(-1, 3)
+    bands = []
+    for lo, hi in RANGE_BANDS_M:
+        m = (a[:, 0] >= lo) & (a[:, 0] < hi)
+        lengths = a[m, 2][np.isfinite(a[m, 2])]
+        bands.append(
+            {
+                "from_m": lo,
+                "to_m": hi if np.isfinite(hi) else None,
+                "n": int(m.sum()),
+                "range_m": float(np.median(a[m, 1])) if m.any() else None,
+                "length_m": float(np.median(lengths)) if lengths.size else None,
+            }
+        )
+    scale = None
+    if len(a) >= 2 and np.ptp(a[:, 0]) > 0:
+        scale = float(np.polyfit(a[:, 0], a[:, 1], 1)[0])
+    return {"bands": bands, "scale": scale}
+
+
+def _signed_stats(values: list[float]) -> dict[str, float | None]:
+    return {"mean": float(np.mean(values)), "median": float(np.median(values))} if values else {"mean": None, "median": None}
+
+
 def summarise(scores: list[SceneScore]) -> dict:
     def cat(name: str) -> list[float]:
         return [x for s in scores for x in getattr(s, name)]
@@ -399,6 +443,8 @@ def summarise(scores: list[SceneScore]) -> dict:
         "speed_last_abs_kmh_steady": _stats(cat("speed_err_last_steady")),
         "speed_car_abs_kmh_steady": _stats(cat("speed_err_car_steady")),
         "position_abs_m": _stats(cat("pos_err")),
+        "speed_signed_kmh": _signed_stats(cat("speed_signed")),
+        "range_bias": range_bias(cat("range_rows")),
         "prediction_abs_m": {h: _stats(cat_h("pred_err", h)) for h in ("0.12", "0.24")},
         "prediction_speed_abs_kmh": {h: _stats(cat_h("pred_speed_err", h)) for h in ("0.12", "0.24")},
         "prediction_own_abs_m": {h: _stats(cat_h("pred_own_err", h)) for h in ("0.12", "0.24")},
@@ -529,7 +575,30 @@ def markdown_table(summary: dict) -> str:
         f"at last appearance {_fmt(s['speed_last_abs_kmh_steady']['mean'])} / "
         f"{_fmt(s['speed_last_abs_kmh_steady']['median'])} km/h (mean / median)."
     )
+    lines.append("")
+    lines.append(_range_line(s))
     return "\n".join(lines)
+
+
+def _range_line(s: dict) -> str:
+    """The signed errors in words: where the fixes sit against the truth, and the speed bias that follows."""
+    rb = s["range_bias"]
+    bands = [b for b in rb["bands"] if b["n"]]
+    if not bands:
+        return "Signed errors: no matched frames."
+
+    def span(b: dict) -> str:
+        return f"{b['from_m']:g}-{b['to_m']:g} m" if b["to_m"] is not None else f"beyond {b['from_m']:g} m"
+
+    rng = ", ".join(f"{span(b)} {b['range_m']:+.2f}" for b in bands)
+    length = ", ".join(f"{span(b)} {b['length_m']:+.2f}" for b in bands if b["length_m"] is not None)
+    scale = f"{100 * rb['scale']:+.2f} %" if rb["scale"] is not None else "-"
+    sp = s["speed_signed_kmh"]
+    return (
+        f"Signed errors (estimate - truth): range from the camera along the road, median m by distance: {rng}; "
+        f"slope {scale} of the distance. Footprint length, median m: {length}. "
+        f"Speed per frame {_fmt(sp['mean'], nd=2)} / {_fmt(sp['median'], nd=2)} km/h (mean / median)."
+    )
 
 
 def plots(scores: list[SceneScore], out_dir: str | Path) -> list[Path]:

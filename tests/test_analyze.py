@@ -113,3 +113,47 @@ def test_eval_refuses_an_analysis_of_another_video(tmp_path: Path, rear_end: tup
     assert res.returncode == 2 and "expected the analyze output of this scene" in res.stderr, res.stderr
     res = _cli("eval", str(tmp_path / "missing"), str(out))
     assert res.returncode == 2 and "does not exist" in res.stderr, res.stderr
+
+
+def test_eval_reports_the_signed_range_and_speed_bias(tmp_path: Path, rear_end: tuple[Path, Path]) -> None:
+    """An analysis that places every vehicle 2 % too close to the camera, with footprints 0.5 m too long
+    and speeds 2 % too low (what a range that shrinks by 2 % gives), is scored as exactly that."""
+    from service.evaluation import range_bias, score_scene, summarise
+    from service.synth.truth import load_truth
+
+    scene, _ = rear_end
+    truth = load_truth(scene)
+    frames: dict[int, list[dict]] = {}
+    for v in truth.vehicles:
+        for k, f in enumerate(v.frame):
+            fp = np.asarray(v.footprint_m[k], dtype=float)
+            x0 = fp[:, 0].min()
+            fp[:, 0] = x0 + (fp[:, 0] - x0) * (np.ptp(fp[:, 0]) + 0.5) / np.ptp(fp[:, 0])
+            fp[:, 0] += 0.98 * v.x_m[k] - fp[:, 0].mean()
+            frames.setdefault(f, []).append(
+                {
+                    "id": v.id,
+                    "x_m": 0.98 * v.x_m[k],
+                    "y_m": v.y_m[k],
+                    "speed_kmh": 0.98 * v.speed_kmh[k],
+                    "footprint_m": fp.tolist(),
+                }
+            )
+    out = tmp_path / "biased"
+    out.mkdir()
+    n = round(truth.duration_s * truth.fps)
+    with (out / "states.jsonl").open("w") as fh:
+        for f in range(n):
+            fh.write(json.dumps({"frame": f, "t": f / truth.fps, "vehicles": frames.get(f, [])}) + "\n")
+    (out / "alerts.jsonl").write_text("")
+    s = summarise([score_scene(scene, out)])
+    assert s["range_bias"]["scale"] == pytest.approx(-0.02, abs=1e-3)
+    bands = [b for b in s["range_bias"]["bands"] if b["n"]]
+    assert len(bands) >= 2
+    for b in bands:
+        assert b["length_m"] == pytest.approx(0.5, abs=1e-6)
+        far = b["to_m"] if b["to_m"] is not None else 200.0
+        assert -0.02 * far - 1e-9 <= b["range_m"] <= -0.02 * b["from_m"] + 1e-9
+    speeds = np.array([x for v in truth.vehicles for x in v.speed_kmh])
+    assert s["speed_signed_kmh"]["mean"] < 0 and s["speed_signed_kmh"]["mean"] >= -0.02 * speeds.max()
+    assert range_bias([])["scale"] is None and all(b["n"] == 0 for b in range_bias([])["bands"])
