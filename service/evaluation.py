@@ -414,7 +414,9 @@ def range_bias(rows: list[tuple[float, float, float]]) -> dict:
 
 
 def _signed_stats(values: list[float]) -> dict[str, float | None]:
-    return {"mean": float(np.mean(values)), "median": float(np.median(values))} if values else {"mean": None, "median": None}
+    if not values:
+        return {"mean": None, "median": None}
+    return {"mean": float(np.mean(values)), "median": float(np.median(values))}
 
 
 def summarise(scores: list[SceneScore]) -> dict:
