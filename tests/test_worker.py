@@ -183,11 +183,14 @@ def test_worker_publishes_and_applies_a_config_change_without_restart(store: Wor
         assert store.metrics("c1").get("frames_total", 0) >= 1
 
         # New config (speed limit and source): applied by the same running worker, no restart.
-        v2 = store.put_camera("c1", CameraConfig(source=str(video_b), name="North gate", speed_limit_kmh=80))
+        # Looping, so that it still has frames for this test to read whenever the worker switches to it
+        # (played once, the worker may take all 30 of its frames before the test reads one).
+        source_b = f"file://{video_b}?loop=1"
+        v2 = store.put_camera("c1", CameraConfig(source=source_b, name="North gate", speed_limit_kmh=80))
         wait_for(lambda: (store.get_danger_map("c1") or {}).get("speed_limit_kmh") == 80, 5.0, "the new config")
         assert worker.runners["c1"] is runner and th.is_alive() and runner.version == v2
         assert [c.speed_limit_kmh for c in built] == [50, 80]
-        wait_for(lambda: runner.source is not None and runner.source.url == str(video_b), 5.0, "the new source")
+        wait_for(lambda: runner.source is not None and runner.source.url == source_b, 5.0, "the new source")
         frame = wait_for(lambda: runner.source.read(timeout=1.0), 5.0, "a frame of the new source")
         assert frame.image[20:, :].mean() == pytest.approx(90, abs=6)  # video b's grey level
     finally:
