@@ -42,6 +42,11 @@ from service.safety import CONFLICT_TYPES, KMH, VehicleBatch, conflict_type, upp
 from service.schemas import Alert
 
 CLOSE_CALL_TYPES = ("close_following", "conflict", "crash_predicted", "crash_detected")
+# A vehicle's direction of travel is that of its displacement over the last seconds (its velocity
+# integrated with this time constant), taken once that displacement is this long: the velocity of a
+# vehicle at rest is the tracker's noise, and one frame's of it must not turn the vehicle round.
+TRAVEL_TAU_S = 2.0
+TRAVEL_MIN_M = 1.0
 
 
 def _num(x: float) -> float | None:
@@ -278,16 +283,27 @@ class _Vehicle:
     vel: np.ndarray | None = None  # this frame's velocity
     prev_vel: np.ndarray | None = None  # previous frame's velocity
     prev_speed: float | None = None  # previous frame's speed
-    heading: np.ndarray | None = None  # last heading while moving
+    heading: np.ndarray | None = None  # direction of travel (unit), once known
+    travel: tuple[float, float] = (0.0, 0.0)  # recent displacement, m (decaying)
+    crashed_with: set[int] = field(default_factory=set)  # vehicles it was in a detected crash with
     last_seen: float = -math.inf
     last_live: float = -math.inf  # last time vehicles passed it fast (its lane is live)
     decel: float = 0.0  # speed drop rate over decel_window_s, m/s²
     n_obs: int = -1  # fixes its track had at the last frame
     last_fix: float = -math.inf  # when its fix count last changed (a new measurement)
 
-    def push(self, t: float, speed: float, vel: np.ndarray, heading: np.ndarray, window: float) -> None:
+    def push(self, t: float, speed: float, vel: np.ndarray, vxy: tuple[float, float], window: float) -> None:
+        """This frame's estimate; ``vxy`` is ``vel`` as Python floats (the displacement's arithmetic)."""
         self.prev_speed = self.speeds[-1] if self.speeds else None
         self.prev_vel = self.vel
+        if self.times:
+            dt = t - self.times[-1]
+            keep = math.exp(-dt / TRAVEL_TAU_S)
+            tx, ty = self.travel[0] * keep + vxy[0] * dt, self.travel[1] * keep + vxy[1] * dt
+            self.travel = (tx, ty)
+            dist = math.hypot(tx, ty)
+            if dist >= TRAVEL_MIN_M:
+                self.heading = np.array([tx / dist, ty / dist])
         self.times.append(t)
         self.speeds.append(speed)
         self.last_seen = t
@@ -298,8 +314,6 @@ class _Vehicle:
         dt = t - self.times[0]
         self.decel = (self.speeds[0] - speed) / dt if dt >= 0.5 * window else 0.0
         self.vel = vel
-        if speed > 0.5:
-            self.heading = heading
 
 
 @dataclass
@@ -472,16 +486,14 @@ class EventEngine:
 
     def _remember(self, t: float, batch: VehicleBatch) -> None:
         w = self.cfg.decel_window_s
-        with np.errstate(divide="ignore", invalid="ignore"):
-            head = batch.vel / batch.speed[:, None]  # used only where speed > 0.5: vel / speed, all at once
         vel = batch.vel
-        for k, (vid, sp, n) in enumerate(
-            zip(batch.ids.tolist(), batch.speed.tolist(), batch.n_obs.tolist(), strict=True)
+        for k, (vid, sp, n, vxy) in enumerate(
+            zip(batch.ids.tolist(), batch.speed.tolist(), batch.n_obs.tolist(), vel.tolist(), strict=True)
         ):
             mem = self._vehicles.get(vid)
             if mem is None:
                 mem = self._vehicles[vid] = _Vehicle()
-            mem.push(t, sp, vel[k], head[k], w)
+            mem.push(t, sp, vel[k], vxy, w)
             if n != mem.n_obs:
                 mem.n_obs, mem.last_fix = n, t
 
@@ -682,6 +694,9 @@ class EventEngine:
             c.slow_since = t if c.slow_since is None else c.slow_since
             if t - c.slow_since + 1e-9 >= cfg.impact_sustain_s:
                 c.fired = True
+                for a, b in (pair, pair[::-1]):
+                    if a in self._vehicles:
+                        self._vehicles[a].crashed_with.add(b)
                 c.key = key = self._crash_site(key, loc, t)
                 self._emit(out, key, "crash_detected", pair, frame, t, sev, loc, m)
 
@@ -794,8 +809,13 @@ class EventEngine:
             self._emit(out, key, "stopped_vehicle", (vid,), frame, t, sev, loc, m)
 
     def _queued(self, batch: VehicleBatch, i: int, slowish: np.ndarray, mem: _Vehicle) -> bool:
-        """Whether another slow vehicle stands just ahead of ``i`` in its lane (then ``i`` waits in a queue)."""
+        """Whether another slow vehicle stands just ahead of ``i`` in its lane (then ``i`` waits in a queue).
+
+        Not one it crashed with: the car that ran into another stands behind it because of the crash.
+        """
         others = slowish[slowish != i]
+        if mem.crashed_with and len(others):
+            others = others[~np.isin(batch.ids[others], list(mem.crashed_with))]
         if len(others) == 0:
             return False
         d = mem.heading if mem.heading is not None else np.array([1.0, 0.0])

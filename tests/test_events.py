@@ -274,6 +274,41 @@ def test_cars_queued_behind_a_stopped_car_are_not_each_reported():
     assert {a.vehicles[0] for a in of(alerts, "stopped_vehicle")} == {1}
 
 
+def test_a_stopped_car_whose_velocity_jitters_backwards_is_not_queued_behind_its_follower():
+    # After a rear-end crash the struck car (1) stops at x = 56 m and the car that hit it (2) 7 m behind.
+    # As the struck car settles, its tracker's velocity points backwards at 0.7 m/s for a few frames:
+    # noise, not a car reversing, so the car behind it must not become one "ahead" of it in a queue.
+    def scene(t):
+        if t < 2.0:
+            x1, v1, a1 = 36 + 20 * t - 5 * t**2, 20 - 10 * t, -10.0
+        else:
+            x1, v1, a1 = 56.0, (-0.7 if 2.2 <= t < 2.4 else 0.0), 0.0
+        x2, v2 = (29 + 20 * t - 5 * t**2, 20 - 10 * t) if t < 2.0 else (49.0, 0.0)
+        rows = [(1, x1, 0, v1, 0, a1, 0), (2, x2, 0, v2, 0, 0, 0)]
+        rows += [(10 + k, (25 * t + 50 * k) % 300 - 100, 3.5, 25, 0, 0, 0) for k in range(6)]
+        return rows
+
+    alerts, _ = run(scene, 8.0)
+    stopped = of(alerts, "stopped_vehicle")
+    assert {a.vehicles[0] for a in stopped} == {1}  # the car behind waits in its queue
+    assert stopped[0].t - 2.0 <= 5.0
+
+
+def test_both_cars_of_a_rear_end_crash_are_reported_stopped_not_one_queued_behind_the_other():
+    # the rear-end crash, the two cars then standing nose to tail in lane 0; traffic passes in lane 1
+    def scene(t):
+        rows = rear_end(t)
+        rows += [(10 + k, (25 * t + 50 * k) % 300 - 100, 3.5, 25, 0, 0, 0) for k in range(6)]
+        return rows
+
+    alerts, _ = run(scene, 10.0)
+    assert of(alerts, "crash_detected")
+    stopped = of(alerts, "stopped_vehicle")
+    assert {a.vehicles[0] for a in stopped} == {1, 2}
+    t_rest = T_CONTACT + 17.5 / 7.0
+    assert max(min(a.t for a in stopped if a.vehicles[0] == v) for v in (1, 2)) - t_rest <= 5.0
+
+
 def test_speeding_against_the_camera_limit_with_tolerance():
     def scene(t):
         return [(1, 100 / 3.6 * t, 0, 100 / 3.6, 0, 0, 0), (2, 84 / 3.6 * t, 3.5, 84 / 3.6, 0, 0, 0)]
