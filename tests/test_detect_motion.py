@@ -318,3 +318,42 @@ def test_grey_bodies_darker_than_the_road_are_not_shadow() -> None:
     assert learnt.precision > mog2.precision + 0.25, (learnt.precision, mog2.precision)  # fewer broken blobs
     err = np.abs(np.array(learnt.box_err))
     assert np.median(err, axis=0).max() <= 3.0
+
+
+def test_smoothing_brings_an_outlines_extremes_back_to_the_object() -> None:
+    """The 3D box's tangents touch an outline's most extreme points.  On the pixel outline of a slanted
+    rectangle those are the outermost corners of its staircase; along the outline's smoothed course they
+    lie nearer the true sides."""
+    from service.detect.motion import smooth_closed
+
+    rng = np.random.default_rng(4)
+    raw_err, smooth_err = [], []
+    for _ in range(20):
+        c, ang = rng.uniform(40, 60, 2), rng.uniform(0.1, 1.4)
+        half = rng.uniform(8, 20, 2)
+        u = np.array([np.cos(ang), np.sin(ang)])
+        v = np.array([-u[1], u[0]])
+        corners = np.array([c + sa * half[0] * u + sb * half[1] * v for sa, sb in ((-1, -1), (1, -1), (1, 1), (-1, 1))])
+        mask = np.zeros((100, 100), np.uint8)
+        cv2.fillPoly(mask, [np.round(corners * 16).astype(np.int32)], 255, cv2.LINE_8, 4)  # pixel centres inside
+        cs, _ = cv2.findContours(mask, cv2.RETR_EXTERNAL, cv2.CHAIN_APPROX_NONE)
+        pts = cs[0].reshape(-1, 2).astype(np.float64)
+        for normal, side in ((u, half[0]), (-u, half[0]), (v, half[1]), (-v, half[1])):
+            true = float(c @ normal) + side  # the side's distance along its outward normal
+            raw_err.append(float((pts @ normal).max()) - true)
+            smooth_err.append(float((smooth_closed(pts, 1.0) @ normal).max()) - true)
+    raw, smooth = np.mean(raw_err), np.mean(smooth_err)
+    assert raw > 0.2  # the staircase's corners stick out
+    assert abs(smooth) < 0.6 * raw
+    # many outlines in one pass: each point the kernel's weighted sum of its own outline's points (wrapping)
+    from service.detect.motion import smooth_outlines
+
+    outlines = [pts, pts[::3], pts[:9]]
+    w = np.exp(-0.5 * np.arange(-3, 4) ** 2)
+    w /= w.sum()
+    for got, q in zip(smooth_outlines(outlines, 1.0), outlines, strict=True):
+        idx = (np.arange(len(q))[:, None] + np.arange(-3, 4)[None, :]) % len(q)
+        assert np.allclose(got, np.einsum("k,nkd->nd", w, q[idx]), atol=1e-9)
+    # too short for the kernel, or no smoothing: the outline as it was
+    tri = np.array([[0.0, 0.0], [4.0, 0.0], [0.0, 3.0]])
+    assert np.array_equal(smooth_closed(tri, 1.0), tri) and np.array_equal(smooth_closed(pts, 0.0), pts)

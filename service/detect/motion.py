@@ -6,7 +6,12 @@ also takes grey bodies darker than the asphalt for shadow; `service.detect.shado
 scene's one shadow ratio and hands the other candidates touching a blob back to it), clean the mask
 with an opening (noise) and a small closing (holes, windows), and take each external contour as one
 vehicle; ragged, hollow blobs (solidity under `min_solidity`: edge flicker of a shaking camera, foliage)
-are dropped.  Contours are scaled back to full resolution.
+are dropped.  Each outline is smoothed along its length (`smooth_px`) and scaled back to full resolution.
+The smoothing matters to the 3D box: its tangents touch an outline's most extreme points, and on a raw
+pixel outline those are the outermost of its staircase and noise.  Against the hull of the true box corners
+in two synthetic-world scenes, for vehicles under 40 px tall at 1080p, the raw outlines' top lies 1.1-1.2 px
+above the vehicle and their bottom 0.9-1.0 px below it, the smoothed ones' 0.8 and 0.6-0.7 px; far away a
+pixel is a metre of road.
 
 Optionally (`refine=True`) each outline is redrawn at full resolution inside its box: the frame is compared
 with the model's background image (upsampled) and shadow-coloured pixels (darker than the background by a
@@ -85,6 +90,32 @@ def _median_u8(stack: np.ndarray) -> np.ndarray:
     return ((lo.astype(np.uint16) + hi) // 2).astype(np.uint8)
 
 
+def smooth_closed(points: np.ndarray, sigma: float) -> np.ndarray:
+    """A closed outline (K, 2) of evenly spaced points, each coordinate convolved along the outline (wrapping
+    round) with a Gaussian of ``sigma`` points; outlines too short for the kernel come back as they are."""
+    return smooth_outlines([points], sigma)[0]
+
+
+def smooth_outlines(outlines: list[np.ndarray], sigma: float) -> list[np.ndarray]:
+    """`smooth_closed` of many outlines in one convolution: each is wrapped round by the kernel's reach and
+    the wrapped copies laid end to end, so the kernel never spans two outlines at a kept point."""
+    pts = [np.asarray(o, dtype=np.float64).reshape(-1, 2) for o in outlines]
+    r = int(math.ceil(3.0 * sigma))
+    todo = [i for i, q in enumerate(pts) if sigma > 0 and len(q) >= 2 * r + 1]
+    if not todo:
+        return pts
+    k = np.exp(-0.5 * (np.arange(-r, r + 1) / sigma) ** 2)
+    k /= k.sum()
+    ext = np.concatenate([np.concatenate([pts[i][-r:], pts[i], pts[i][:r]]) for i in todo])
+    sm = np.stack([np.convolve(ext[:, 0], k, mode="valid"), np.convolve(ext[:, 1], k, mode="valid")], axis=1)
+    start = 0
+    for i in todo:
+        n = len(pts[i])
+        pts[i] = sm[start : start + n]  # valid output m is centred on padded input m + r: point m - start
+        start += n + 2 * r
+    return pts
+
+
 def _channel_sum(pixels: np.ndarray) -> np.ndarray:
     """B + G + R + 3 of uint8 pixels (..., 3) as float32, the terms of the shadow ratio (exact: small integers)."""
     p = pixels.astype(np.float32)
@@ -119,7 +150,8 @@ def _extent(d: Detection) -> float:
 class MotionDetector:
     """Moving-blob detector.  Sizes are full-resolution pixels except the morphology kernels (work pixels).
 
-    Main knobs: `work_width` (resolution the model runs at: cost vs. outline detail), `var_threshold`
+    Main knobs: `work_width` (resolution the model runs at: cost vs. outline detail), `smooth_px` (the
+    outline's smoothing, work pixels along it; 0: the raw pixel outline), `var_threshold`
     (MOG2's squared Mahalanobis distance for foreground), `absorb_s` (how long a stopped object stays
     foreground), `warmup_s`, `min_area` (None: max(80, 2.5e-4 x frame area)), `min_solidity`, `min_extent`, `refine`,
     `size_to_class(box, area_px) -> class` (without calibration a blob's size says little, so every blob is
@@ -149,6 +181,7 @@ class MotionDetector:
         default_class: str = "car",
         min_solidity: float = 0.6,
         min_extent: float = 0.3,
+        smooth_px: float = 1.0,
     ) -> None:
         if algorithm not in ("mog2", "knn"):
             raise DetectorError(f"motion algorithm must be 'mog2' or 'knn', got {algorithm!r}")
@@ -158,6 +191,8 @@ class MotionDetector:
             raise DetectorError(
                 f"absorb_s must be > 0, warmup_s and settle_s >= 0, got {absorb_s}, {warmup_s}, {settle_s}"
             )
+        if not (math.isfinite(smooth_px) and smooth_px >= 0):
+            raise DetectorError(f"smooth_px must be a number of work pixels >= 0, got {smooth_px}")
         if default_class not in VEHICLE_CLASSES:
             raise DetectorError(f"default_class must be one of {VEHICLE_CLASSES}, got {default_class!r}")
         self.work_width = int(work_width)
@@ -181,6 +216,7 @@ class MotionDetector:
         self.default_class = default_class
         self.min_solidity = float(min_solidity)
         self.min_extent = float(min_extent)
+        self.smooth_px = float(smooth_px)
         self.reset()
 
     def reset(self) -> None:
@@ -314,7 +350,9 @@ class MotionDetector:
             return []
         mask = self._clean(mask, ww)
         self.last_mask = mask
-        contours, _ = cv2.findContours(mask, cv2.RETR_EXTERNAL, cv2.CHAIN_APPROX_SIMPLE)
+        # Every boundary pixel (not just the corners of straight runs) when the outline is to be smoothed.
+        approx = cv2.CHAIN_APPROX_NONE if self.smooth_px > 0 else cv2.CHAIN_APPROX_SIMPLE
+        contours, _ = cv2.findContours(mask, cv2.RETR_EXTERNAL, approx)
         min_area = self.min_area if self.min_area is not None else max(80.0, 2.5e-4 * W * H)
         min_area_work = min_area / (sx * sy)
         contours = [c for c in contours if cv2.contourArea(c) >= min_area_work]
@@ -323,9 +361,10 @@ class MotionDetector:
         if self.refine:
             self._background()
         out: list[Detection] = []
-        for c in contours:
+        smoothed = smooth_outlines([c.reshape(-1, 2) for c in contours], self.smooth_px)
+        for c, pts in zip(contours, smoothed, strict=True):
             det = self._refined(frame, small.shape, c, sx, sy) if self.refine and self._bg is not None else None
-            out.append(det if det is not None else self._coarse(c, sx, sy))
+            out.append(det if det is not None else self._coarse(c, pts, sx, sy))
         # a vehicle is a compact blob filling much of its box; flicker of edges and foliage makes ragged,
         # hollow ones (low solidity) and thin diagonal streaks (low extent: blob area / box area)
         return [d for d in out if d.score >= self.min_solidity and _extent(d) >= self.min_extent]
@@ -412,10 +451,10 @@ class MotionDetector:
         score = float(np.clip(area / hull_area, 0.0, 1.0)) if hull_area > 0 else 0.0  # solidity: blobs, not noise
         return Detection(box=box, score=score, cls=self._classify(box, area), contour=contour)
 
-    def _coarse(self, c: np.ndarray, sx: float, sy: float) -> Detection:
-        """Work-resolution contour scaled to full resolution (pixel centres map to pixel centres)."""
-        pts = c.reshape(-1, 2).astype(np.float64)
-        pts = (pts + 0.5) * np.array([sx, sy]) - 0.5
+    def _coarse(self, c: np.ndarray, smoothed: np.ndarray, sx: float, sy: float) -> Detection:
+        """Work-resolution contour ``c`` (``smoothed``: its smoothed points) scaled to full resolution (pixel
+        centres map to pixel centres)."""
+        pts = (smoothed + 0.5) * np.array([sx, sy]) - 0.5
         return self._make(pts, float(cv2.contourArea(c)) * sx * sy)
 
     def _refined(
