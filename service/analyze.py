@@ -45,8 +45,9 @@ class CarTrack:
 
         Not the speed at its last appearance (the paper's): a car leaves the view far away or cut by
         the frame's edge, where the fixes are worst; the median is robust to those and to a young
-        track's first guesses.  On the synthetic suite it is 3.8 km/h off the car's mean speed against
-        4.9 km/h at the last appearance (1.6 against 3.1 for cars at a steady speed).
+        track's first guesses.  On the synthetic suite it is 4.0 / 1.4 km/h (mean / median) off the car's
+        mean speed against 4.8 / 2.1 km/h at the last appearance (2.4 / 0.8 against 3.2 / 1.3 for cars at a
+        steady speed, whose mean is a few far tracks at night).
         """
         return float(np.median(self.speeds_kmh)) if self.speeds_kmh else 0.0
 
