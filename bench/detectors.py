@@ -156,6 +156,7 @@ def main() -> None:
         return
     detectors: dict[str, object] = {
         "motion (640, default)": MotionDetector(),
+        "motion (640, raw pixel outlines)": MotionDetector(smooth_px=0),
         "motion (640, refine)": MotionDetector(refine=True),
         "motion (960)": MotionDetector(work_width=960),
         "motion (480)": MotionDetector(work_width=480),

@@ -364,7 +364,10 @@ class CameraPipeline:
         self, batch: VehicleBatch, tracks: list[Track], measured: dict[int, tuple[np.ndarray, np.ndarray]]
     ) -> VehicleBatch:
         """``batch`` without the unmeasured vehicles whose image box contradicts their road estimate
-        (`coast_box_margin`); each kept vehicle's record gets the image point of its centre."""
+        (`coast_box_margin`), or whose estimate has coasted out of the range where the camera could
+        measure it (a fix there would be noisier than `max_measurement_std_m`: near the horizon a box
+        grown by its size spans hundreds of metres of road, so it contradicts no estimate); each kept
+        vehicle's record gets the image point of its centre."""
         if not len(batch):
             return batch
         contact = road_to_image(self.cal, batch.pos)  # (a point behind the camera projects to NaN)
@@ -379,6 +382,9 @@ class CameraPipeline:
             inside = (np.abs(p[:, 0] - (b[:, 0] + b[:, 2]) / 2) <= (0.5 + grow) * w) & (
                 np.abs(p[:, 1] - (b[:, 1] + b[:, 3]) / 2) <= (0.5 + grow) * h
             )
+            # (NaN, above the horizon or behind the camera, is out of range too)
+            std = road_noise_std(self.cal, np.where(inside[:, None], p, 0.0), self.config.measurement_px)
+            inside &= std[:, 0] <= self.config.max_measurement_std_m
             if not inside.all():
                 keep = np.ones(len(batch), dtype=bool)
                 keep[check[~inside]] = False

@@ -50,7 +50,9 @@ def _ghost_frames(scene: Path, out: Path, config: PipelineConfig) -> list[tuple[
 
 def test_a_coasting_vehicle_the_camera_contradicts_is_not_reported(edge_stop: Path, tmp_path: Path) -> None:
     # Unchecked, the track that took the stopped car's still blob coasts on the road at the other
-    # car's 98 km/h, for seconds, to 100 m behind the camera.
+    # car's 98 km/h, for seconds, to 100 m behind the camera.  And a far track near the horizon, whose
+    # box grown by its size spans hundreds of metres of road, coasts from 217 to 370 m at 112 km/h
+    # unless an estimate beyond the range the camera can measure is not reported.
     unchecked = _ghost_frames(edge_stop, tmp_path / "unchecked", PipelineConfig(coast_box_margin=None))
     assert len(unchecked) > 50 and max(d for *_, d in unchecked) > 50.0
     assert _ghost_frames(edge_stop, tmp_path / "checked", PipelineConfig()) == []

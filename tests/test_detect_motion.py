@@ -205,6 +205,8 @@ def test_factory_and_options() -> None:
         make_detector("yolo")
     with pytest.raises(DetectorError, match="'mog2' or 'knn'"):
         MotionDetector(algorithm="gmg")
+    with pytest.raises(DetectorError, match="smooth_px must be a number of work pixels >= 0, got -1"):
+        make_detector("motion", smooth_px=-1)
 
 
 # -- the synthetic world ------------------------------------------------------------------------------------
