@@ -45,6 +45,7 @@ STEADY_SPEED_STD_KMH = 1.0
 SAME_ESTIMATE_M = 1e-6
 # Distance bands (m along the road from the camera's foot) of the fixes' signed range error.
 RANGE_BANDS_M = ((0.0, 30.0), (30.0, 60.0), (60.0, 90.0), (90.0, float("inf")))
+RANGE_SCALE_FROM_M = 10.0  # the range error's ratio to the distance is taken beyond this distance
 
 
 @dataclass
@@ -389,9 +390,10 @@ def range_bias(rows: list[tuple[float, float, float]]) -> dict:
     """Signed range error of the fixes by distance from the camera (rows: distance, range error, length error).
 
     ``bands``: the median range and footprint-length errors in each of `RANGE_BANDS_M`; ``scale``: the
-    least-squares slope of the range error over the distance.  A position error that grows with the
-    distance, as a scale error does, biases every speed by that fraction: a scale of -0.015 reads 100 km/h
-    as about 98.5, which no filtering removes.
+    median of the range error over the distance, beyond `RANGE_SCALE_FROM_M` (nearer, a few centimetres
+    make a large ratio).  A position error that grows with the distance, as a scale error does, biases
+    every speed by that fraction: a scale of -0.015 reads 100 km/h as about 98.5, which no filtering
+    removes.  (A median: a least-squares slope follows the few far estimates that are metres off.)
     """
     a = np.asarray(rows, dtype=np.float64).reshape(-1, 3)
     bands = []
@@ -407,9 +409,8 @@ def range_bias(rows: list[tuple[float, float, float]]) -> dict:
                 "length_m": float(np.median(lengths)) if lengths.size else None,
             }
         )
-    scale = None
-    if len(a) >= 2 and np.ptp(a[:, 0]) > 0:
-        scale = float(np.polyfit(a[:, 0], a[:, 1], 1)[0])
+    far = a[:, 0] >= RANGE_SCALE_FROM_M
+    scale = float(np.median(a[far, 1] / a[far, 0])) if far.any() else None
     return {"bands": bands, "scale": scale}
 
 
@@ -598,7 +599,7 @@ def _range_line(s: dict) -> str:
     sp = s["speed_signed_kmh"]
     return (
         f"Signed errors (estimate - truth): range from the camera along the road, median m by distance: {rng}; "
-        f"slope {scale} of the distance. Footprint length, median m: {length}. "
+        f"median {scale} of the distance. Footprint length, median m: {length}. "
         f"Speed per frame {_fmt(sp['mean'], nd=2)} / {_fmt(sp['median'], nd=2)} km/h (mean / median)."
     )
 
