@@ -283,7 +283,7 @@ class _Vehicle:
     vel: np.ndarray | None = None  # this frame's velocity
     prev_vel: np.ndarray | None = None  # previous frame's velocity
     prev_speed: float | None = None  # previous frame's speed
-    heading: np.ndarray | None = None  # direction of travel (unit), once known
+    heading: tuple[float, float] | None = None  # direction of travel (unit), once known
     travel: tuple[float, float] = (0.0, 0.0)  # recent displacement, m (decaying)
     crashed_with: set[int] = field(default_factory=set)  # vehicles it was in a detected crash with
     last_seen: float = -math.inf
@@ -303,7 +303,7 @@ class _Vehicle:
             self.travel = (tx, ty)
             dist = math.hypot(tx, ty)
             if dist >= TRAVEL_MIN_M:
-                self.heading = np.array([tx / dist, ty / dist])
+                self.heading = (tx / dist, ty / dist)
         self.times.append(t)
         self.speeds.append(speed)
         self.last_seen = t
@@ -818,7 +818,7 @@ class EventEngine:
             others = others[~np.isin(batch.ids[others], list(mem.crashed_with))]
         if len(others) == 0:
             return False
-        d = mem.heading if mem.heading is not None else np.array([1.0, 0.0])
+        d = np.array(mem.heading if mem.heading is not None else (1.0, 0.0))
         rel = batch.pos[others] - batch.pos[i]
         lon = rel @ d
         lat = np.abs(rel @ np.array([-d[1], d[0]]))
