@@ -123,7 +123,19 @@ def up(
     _serve(Settings(), cams, host, port, data_dir)
 
 
-DEMO_SCENE = {"scene": "rear_end", "seed": 11, "duration": 24.0, "width": 1280, "height": 720}
+# A rear-end crash seen from a bridge looking back along the road (the suite's `bridge_tele` camera):
+# crashcast warns of it 0.5 s before contact and reports it 2.3 s after.  (From the preset's own low
+# camera the car that hits hides the van it hits, and neither is seen: see README, Known limits.)
+DEMO_SCENE = {"scene": "rear_end", "seed": 11, "duration": 24.0, "width": 1280, "height": 720, "camera": "bridge_tele"}
+DEMO_SPEC_FILE = "demo-spec.json"  # what the cached render was made from: another spec renders anew
+
+
+def demo_scene_cached(scene_dir: Path) -> bool:
+    """Whether ``scene_dir`` holds a render of today's `DEMO_SCENE` (an older demo's is rendered anew)."""
+    try:
+        return (scene_dir / "video.mp4").exists() and json.loads((scene_dir / DEMO_SPEC_FILE).read_text()) == DEMO_SCENE
+    except (OSError, ValueError):
+        return False
 
 
 def demo(
@@ -134,13 +146,15 @@ def demo(
     """Render a synthetic scene with a crash (once; cached in DATA_DIR) and run `up` on it, looping."""
     from service.synth.render import render_scene
     from service.synth.scenes import make_scene
+    from service.synth.suite import CAMERAS
 
     scene_dir = data_dir / "demo-scene"
-    if not (scene_dir / "video.mp4").exists():
+    if not demo_scene_cached(scene_dir):
         typer.echo(f"rendering the demo scene into {scene_dir} (once) ...")
         spec = dict(DEMO_SCENE)
-        name = spec.pop("scene")
-        render_scene(make_scene(name, **spec), scene_dir, progress=True)
+        name, camera = spec.pop("scene"), spec.pop("camera")
+        render_scene(make_scene(name, camera=CAMERAS[camera], **spec), scene_dir, progress=True)
+        (scene_dir / DEMO_SPEC_FILE).write_text(json.dumps(DEMO_SCENE))
     cams_yaml = data_dir / "demo-cameras.yaml"
     cams_yaml.write_text(
         "cameras:\n"

@@ -18,7 +18,7 @@ import pytest
 from _live_sources import free_port
 from _svc import wait_until
 
-from crashcast.cmd_up import CamerasFileError, load_cameras_file
+from crashcast.cmd_up import DEMO_SCENE, DEMO_SPEC_FILE, CamerasFileError, demo_scene_cached, load_cameras_file
 
 REPO = Path(__file__).resolve().parents[1]
 LOCATION = {"lat": 49.2, "lon": 16.6, "road": "D1 km 194", "direction": "north"}
@@ -158,12 +158,27 @@ def test_up_serves_cameras_from_yaml_and_stops_cleanly_on_sigterm(serve: Any, sc
 def test_demo_serves_the_cached_demo_scene(serve: Any, scene: Path, tmp_path: Path) -> None:
     data = tmp_path / "demo-data"
     shutil.copytree(scene, data / "demo-scene")  # the cached render: the command skips rendering
+    (data / "demo-scene" / DEMO_SPEC_FILE).write_text(json.dumps(DEMO_SCENE))
     s = serve("demo", data_dir=data)
     see_camera_working(s, "demo", "Demo motorway, synthetic")
     assert "rendering" not in s.output()
     rpid = redis_pid(s.data_dir)  # read while it runs: the marker goes with the server
     rc = s.terminate()
     assert_all_stopped(s, rc, s.worker_pid(), rpid)
+
+
+def test_a_cached_demo_scene_of_another_spec_is_rendered_anew(tmp_path: Path) -> None:
+    d = tmp_path / "demo-scene"
+    assert not demo_scene_cached(d)  # nothing there
+    d.mkdir()
+    (d / "video.mp4").write_bytes(b"\0")
+    assert not demo_scene_cached(d)  # a render of an older demo, before the spec was kept
+    (d / DEMO_SPEC_FILE).write_text(json.dumps({**DEMO_SCENE, "camera": "another"}))
+    assert not demo_scene_cached(d)
+    (d / DEMO_SPEC_FILE).write_text("{not json")
+    assert not demo_scene_cached(d)
+    (d / DEMO_SPEC_FILE).write_text(json.dumps(DEMO_SCENE))
+    assert demo_scene_cached(d)
 
 
 def test_bad_cameras_yaml_exits_2_with_a_clear_message(tmp_path: Path) -> None:
