@@ -22,8 +22,11 @@ import numpy as np
 from scipy.optimize import linear_sum_assignment
 
 from service.calibration_file import load_calibration
+from service.danger_config import DangerConfig
+from service.gaps import quads_touch
 from service.geometry import road_distance, road_to_image
-from service.synth.truth import SceneTruth, load_truth
+from service.safety import VehicleBatch, pair_measures
+from service.synth.truth import SceneTruth, VehicleTruth, load_truth
 
 MATCH_GATE_M = 2.5  # an estimate further than this from a true footprint centre is not that vehicle
 MIN_VISIBLE_FRAMES = 10  # true vehicles measurable for fewer frames are not counted in recall
@@ -46,6 +49,9 @@ SAME_ESTIMATE_M = 1e-6
 # Distance bands (m along the road from the camera's foot) of the fixes' signed range error.
 RANGE_BANDS_M = ((0.0, 30.0), (30.0, 60.0), (60.0, 90.0), (90.0, float("inf")))
 RANGE_SCALE_FROM_M = 10.0  # the range error's ratio to the distance is taken beyond this distance
+# A conflict alert is confirmed when its two vehicles, as the truth has them, were in conflict by the
+# default thresholds within this of the alert's first report (it is raised once a measure is sustained).
+CONFLICT_WINDOW_S = 1.0
 
 
 @dataclass
@@ -82,6 +88,8 @@ class SceneScore:
     crashes: list[dict] = field(default_factory=list)
     stopped: list[dict] = field(default_factory=list)
     false_crash_alerts: int = 0
+    conflicts: int = 0  # conflict incidents raised
+    conflicts_confirmed: int = 0  # ... whose two vehicles were in conflict in the truth (`truth_conflict`)
     danger_t: list[float] = field(default_factory=list)
     danger_v: list[float] = field(default_factory=list)
 
@@ -328,6 +336,27 @@ def score_scene(truth_dir: str | Path, analyze_dir: str | Path) -> SceneScore:
     sc.false_crash_alerts = sum(
         1 for a in crash_alerts if a["id"] not in used and not any(0 <= a["t"] - t0 <= 60.0 for t0 in after)
     )
+    cfg = DangerConfig()
+    # Which true vehicle each track was at the time (a track that went on with another vehicle has
+    # one owner overall but was this one then): its per-frame pairing nearest the alert, else its owner.
+    paired_at = {(f, e["id"]): vid for f, e, vid, _ in matches}
+    w = round(CONFLICT_WINDOW_S * truth.fps)
+
+    def vehicle_at(track: int, t: float) -> int | None:
+        f0 = round(t * truth.fps)
+        for df in sorted(range(-w, w + 1), key=abs):
+            vid = paired_at.get((f0 + df, track))
+            if vid is not None:
+                return vid
+        return owner.get(track, (None,))[0]
+
+    for a in incidents.values():
+        if a["type"] != "conflict":
+            continue
+        sc.conflicts += 1
+        pair = [vehicle_at(v, a["t"]) for v in a["vehicles"]]
+        if None not in pair and pair[0] != pair[1]:
+            sc.conflicts_confirmed += truth_conflict(by_id[pair[0]], by_id[pair[1]], a["t"], truth.fps, cfg)
     stopped_alerts = [a for a in incidents.values() if a["type"] == "stopped_vehicle"]
     for s in truth.stopped:
         hits = [
@@ -341,6 +370,44 @@ def score_scene(truth_dir: str | Path, analyze_dir: str | Path) -> SceneScore:
         ]
         sc.stopped.append({"id": s.id, "reason": s.reason, "latency_s": min(hits) if hits else None})
     return sc
+
+
+def truth_conflict(va: VehicleTruth, vb: VehicleTruth, t: float, fps: float, cfg: DangerConfig) -> bool:
+    """Whether two true vehicles were in conflict within `CONFLICT_WINDOW_S` of ``t``: their true TTC at or
+    under ``ttc_s``, their DRAC at or over ``drac_mps2`` while following, or one's footprint where the
+    other's was at most ``pet_s`` before (PET); measured as the alerts measure them, on the true states."""
+    w, lag = round(CONFLICT_WINDOW_S * fps), round(cfg.pet_s * fps)
+    centre = round(t * fps)
+    frames = [f for f in range(centre - w, centre + w + 1) if va.index_of(f) is not None and vb.index_of(f) is not None]
+    for f in frames:
+        k = (va.index_of(f), vb.index_of(f))
+        vs = (va, vb)
+        heading = np.radians([vs[i].heading[k[i]] for i in (0, 1)])
+        speed = np.array([vs[i].speed_kmh[k[i]] for i in (0, 1)]) / 3.6
+        batch = VehicleBatch.from_kinematics(
+            np.array([0, 1]),
+            [[vs[i].x_m[k[i]], vs[i].y_m[k[i]]] for i in (0, 1)],
+            speed[:, None] * np.column_stack([np.cos(heading), np.sin(heading)]),
+            np.array([vs[i].footprint_m[k[i]] for i in (0, 1)], dtype=np.float64),
+        )
+        pm = pair_measures(batch, cfg)
+        if pm.ttc[0, 1] <= cfg.ttc_s or (pm.angle[0, 1] < cfg.rear_end_max_deg and pm.drac[0, 1] >= cfg.drac_mps2):
+            return True
+    # PET: either vehicle on a place the other covered at most pet_s before
+    firsts, seconds = [], []
+    for first, second in ((va, vb), (vb, va)):
+        for f in range(centre - w, centre + w + 1):
+            k2 = second.index_of(f)
+            if k2 is None:
+                continue
+            for f1 in range(f - lag, f):
+                k1 = first.index_of(f1)
+                if k1 is not None:
+                    firsts.append(first.footprint_m[k1])
+                    seconds.append(second.footprint_m[k2])
+    if not firsts:
+        return False
+    return bool(quads_touch(np.asarray(firsts, dtype=np.float64), np.asarray(seconds, dtype=np.float64)).any())
 
 
 def _distances(sc: SceneScore, truth: SceneTruth, truth_dir: Path, analyze_dir: Path) -> None:
@@ -462,6 +529,8 @@ def summarise(scores: list[SceneScore]) -> dict:
         "crash_lead_time_s": _stats(leads),
         "min_lead_time_s": min(leads) if leads else None,
         "false_crash_alerts": sum(s.false_crash_alerts for s in scores),
+        "conflicts": sum(s.conflicts for s in scores),
+        "conflicts_confirmed": sum(s.conflicts_confirmed for s in scores),
         "false_crash_alerts_per_hour": (sum(s.false_crash_alerts for s in scores) / hours) if hours else None,
         "false_crash_alerts_per_hour_steady": (sum(s.false_crash_alerts for s in steady) / hours_steady)
         if hours_steady
@@ -573,6 +642,8 @@ def markdown_table(summary: dict) -> str:
         f"({_fmt(s['false_crash_alerts_per_hour_steady'], nd=1)} per camera-hour on crash-free scenes). "
         f"Stopped vehicles reported within 5 s: {s['stopped_reported_within_5s']}/{s['stopped_vehicles']}. "
         f"Id switches: {s['id_switches']}. "
+        f"Conflicts: {s['conflicts']}, {s['conflicts_confirmed']} of them between vehicles in conflict in the truth "
+        f"(TTC, DRAC or PET past the default thresholds within {CONFLICT_WINDOW_S:g} s). "
         f"Vehicles at a steady speed (true std < {STEADY_SPEED_STD_KMH:g} km/h): speed per car "
         f"{_fmt(s['speed_car_abs_kmh_steady']['mean'])} / {_fmt(s['speed_car_abs_kmh_steady']['median'])} km/h, "
         f"at last appearance {_fmt(s['speed_last_abs_kmh_steady']['mean'])} / "

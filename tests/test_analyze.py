@@ -13,6 +13,7 @@ import pytest
 from service.schemas import Alert, FrameState
 from service.synth.render import render_scene
 from service.synth.scenes import make_scene
+from service.synth.truth import SceneTruth, VehicleTruth
 
 
 def _cli(*args: str, timeout: float = 600) -> subprocess.CompletedProcess:
@@ -145,8 +146,18 @@ def test_eval_reports_the_signed_range_and_speed_bias(tmp_path: Path, rear_end: 
     with (out / "states.jsonl").open("w") as fh:
         for f in range(n):
             fh.write(json.dumps({"frame": f, "t": f / truth.fps, "vehicles": frames.get(f, [])}) + "\n")
-    (out / "alerts.jsonl").write_text("")
+    # two conflict alerts: the pair that crashes, 0.5 s before it does, and two vehicles 40 m or more apart
+    col = truth.collisions[0]
+    far = _far_pair(truth)
+    alerts = [
+        {"id": "c1", "type": "conflict", "frame": 0, "t": col.t - 0.5, "vehicles": sorted(col.vehicles)},
+        {"id": "c2", "type": "conflict", "frame": 0, "t": far[2], "vehicles": [far[0].id, far[1].id]},
+    ]
+    for a in alerts:
+        a.update(location_m=[0.0, 0.0], severity=0.5, measures={})
+    (out / "alerts.jsonl").write_text("".join(json.dumps(a) + "\n" for a in alerts))
     s = summarise([score_scene(scene, out)])
+    assert s["conflicts"] == 2 and s["conflicts_confirmed"] == 1
     assert s["range_bias"]["scale"] == pytest.approx(-0.02, abs=1e-3)
     bands = [b for b in s["range_bias"]["bands"] if b["n"]]
     assert len(bands) >= 2
@@ -157,3 +168,34 @@ def test_eval_reports_the_signed_range_and_speed_bias(tmp_path: Path, rear_end: 
     speeds = np.array([x for v in truth.vehicles for x in v.speed_kmh])
     assert s["speed_signed_kmh"]["mean"] < 0 and s["speed_signed_kmh"]["mean"] >= -0.02 * speeds.max()
     assert range_bias([])["scale"] is None and all(b["n"] == 0 for b in range_bias([])["bands"])
+
+
+def test_eval_confirms_a_conflict_only_between_vehicles_in_conflict_in_the_truth(rear_end: tuple[Path, Path]) -> None:
+    from service.danger_config import DangerConfig
+    from service.evaluation import truth_conflict
+    from service.synth.truth import load_truth
+
+    scene, _ = rear_end
+    truth = load_truth(scene)
+    by_id = {v.id: v for v in truth.vehicles}
+    cfg = DangerConfig()
+    col = truth.collisions[0]
+    a, b = (by_id[i] for i in col.vehicles)
+    assert truth_conflict(a, b, col.t - 0.5, truth.fps, cfg)  # closing in, just before they hit
+    far = _far_pair(truth)
+    assert not truth_conflict(far[0], far[1], far[2], truth.fps, cfg)
+
+
+def _far_pair(truth: SceneTruth) -> tuple[VehicleTruth, VehicleTruth, float]:
+    """Two vehicles that share frames but never come within 40 m of each other, and a time they share."""
+    for v in truth.vehicles:
+        for w in truth.vehicles:
+            common = sorted(set(v.frame) & set(w.frame))
+            if v.id < w.id and len(common) > 50:
+                d = [
+                    np.hypot(v.x_m[v.index_of(f)] - w.x_m[w.index_of(f)], v.y_m[v.index_of(f)] - w.y_m[w.index_of(f)])
+                    for f in common
+                ]
+                if min(d) > 40.0:
+                    return v, w, common[len(common) // 2] / truth.fps
+    raise AssertionError("no two vehicles of the scene stay 40 m apart")
