@@ -40,6 +40,7 @@ MIN_TRACK_FRAMES = 10  # shorter tracks are not counted in precision
 WARMUP_OBS = 5  # the paper leaves out predictions from tracks with a shorter history
 IOU_MIN = 0.5
 CRASH_WINDOW_S = 5.0  # crash alerts within this of a true contact belong to it
+CRASH_SITE_S = 60.0  # crash alerts this soon after a true crash, about no true crash, are at its site
 STOPPED_LATENCY_S = 5.0
 CRASH_TYPES = ("crash_predicted", "crash_detected")
 # Vehicles whose true speed varies less than this (std over their life) drive at a steady speed.
@@ -88,6 +89,9 @@ class SceneScore:
     crashes: list[dict] = field(default_factory=list)
     stopped: list[dict] = field(default_factory=list)
     false_crash_alerts: int = 0
+    # crash alerts matched to no true crash but raised within CRASH_SITE_S after one: counted as that
+    # crash's, not as false, yet shown, since they may pair a crashed car with passing traffic
+    crash_site_alerts: int = 0
     conflicts: int = 0  # conflict incidents raised
     conflicts_confirmed: int = 0  # ... whose two vehicles were in conflict in the truth (`truth_conflict`)
     danger_t: list[float] = field(default_factory=list)
@@ -333,9 +337,10 @@ def score_scene(truth_dir: str | Path, analyze_dir: str | Path) -> SceneScore:
         )
     # Crash alerts about vehicles already stopped after a true crash are the same incident.
     after = [c.t for c in truth.collisions]
-    sc.false_crash_alerts = sum(
-        1 for a in crash_alerts if a["id"] not in used and not any(0 <= a["t"] - t0 <= 60.0 for t0 in after)
-    )
+    unmatched = [a for a in crash_alerts if a["id"] not in used]
+    at_site = [a for a in unmatched if any(0 <= a["t"] - t0 <= CRASH_SITE_S for t0 in after)]
+    sc.false_crash_alerts = len(unmatched) - len(at_site)
+    sc.crash_site_alerts = len(at_site)
     cfg = DangerConfig()
     # Which true vehicle each track was at the time (a track that went on with another vehicle has
     # one owner overall but was this one then): its per-frame pairing nearest the alert, else its owner.
@@ -529,6 +534,7 @@ def summarise(scores: list[SceneScore]) -> dict:
         "crash_lead_time_s": _stats(leads),
         "min_lead_time_s": min(leads) if leads else None,
         "false_crash_alerts": sum(s.false_crash_alerts for s in scores),
+        "crash_site_alerts": sum(s.crash_site_alerts for s in scores),
         "conflicts": sum(s.conflicts for s in scores),
         "conflicts_confirmed": sum(s.conflicts_confirmed for s in scores),
         "false_crash_alerts_per_hour": (sum(s.false_crash_alerts for s in scores) / hours) if hours else None,
@@ -639,7 +645,8 @@ def markdown_table(summary: dict) -> str:
         f"detected {s['crashes_detected']}; lead time min {_fmt(s['min_lead_time_s'], nd=2)} s, "
         f"mean {_fmt(s['crash_lead_time_s']['mean'], nd=2)} s. "
         f"False crash alerts: {s['false_crash_alerts']} "
-        f"({_fmt(s['false_crash_alerts_per_hour_steady'], nd=1)} per camera-hour on crash-free scenes). "
+        f"({_fmt(s['false_crash_alerts_per_hour_steady'], nd=1)} per camera-hour on crash-free scenes; "
+        f"{s['crash_site_alerts']} more at a crash site within {CRASH_SITE_S:g} s of the crash, about no true crash). "
         f"Stopped vehicles reported within 5 s: {s['stopped_reported_within_5s']}/{s['stopped_vehicles']}. "
         f"Id switches: {s['id_switches']}. "
         f"Conflicts: {s['conflicts']}, {s['conflicts_confirmed']} of them between vehicles in conflict in the truth "

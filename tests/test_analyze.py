@@ -152,12 +152,15 @@ def test_eval_reports_the_signed_range_and_speed_bias(tmp_path: Path, rear_end: 
     alerts = [
         {"id": "c1", "type": "conflict", "frame": 0, "t": col.t - 0.5, "vehicles": sorted(col.vehicles)},
         {"id": "c2", "type": "conflict", "frame": 0, "t": far[2], "vehicles": [far[0].id, far[1].id]},
+        # a crash predicted between the far pair 10 s after the true crash: at its site, about no true crash
+        {"id": "p1", "type": "crash_predicted", "frame": 0, "t": col.t + 10.0, "vehicles": [far[0].id, far[1].id]},
     ]
     for a in alerts:
         a.update(location_m=[0.0, 0.0], severity=0.5, measures={})
     (out / "alerts.jsonl").write_text("".join(json.dumps(a) + "\n" for a in alerts))
     s = summarise([score_scene(scene, out)])
     assert s["conflicts"] == 2 and s["conflicts_confirmed"] == 1
+    assert s["false_crash_alerts"] == 0 and s["crash_site_alerts"] == 1
     assert s["range_bias"]["scale"] == pytest.approx(-0.02, abs=1e-3)
     bands = [b for b in s["range_bias"]["bands"] if b["n"]]
     assert len(bands) >= 2
