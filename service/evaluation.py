@@ -383,10 +383,10 @@ def truth_conflict(va: VehicleTruth, vb: VehicleTruth, t: float, fps: float, cfg
     other's was at most ``pet_s`` before (PET); measured as the alerts measure them, on the true states."""
     w, lag = round(CONFLICT_WINDOW_S * fps), round(cfg.pet_s * fps)
     centre = round(t * fps)
-    frames = [f for f in range(centre - w, centre + w + 1) if va.index_of(f) is not None and vb.index_of(f) is not None]
-    for f in frames:
-        k = (va.index_of(f), vb.index_of(f))
-        vs = (va, vb)
+    vs = (va, vb)
+    at = [{f: k for k, f in enumerate(v.frame)} for v in vs]  # frame -> entry (list.index is a scan each)
+    both = [(at[0][f], at[1][f]) for f in range(centre - w, centre + w + 1) if f in at[0] and f in at[1]]
+    for k in both:
         heading = np.radians([vs[i].heading[k[i]] for i in (0, 1)])
         speed = np.array([vs[i].speed_kmh[k[i]] for i in (0, 1)]) / 3.6
         batch = VehicleBatch.from_kinematics(
@@ -399,20 +399,18 @@ def truth_conflict(va: VehicleTruth, vb: VehicleTruth, t: float, fps: float, cfg
         if pm.ttc[0, 1] <= cfg.ttc_s or (pm.angle[0, 1] < cfg.rear_end_max_deg and pm.drac[0, 1] >= cfg.drac_mps2):
             return True
     # PET: either vehicle on a place the other covered at most pet_s before
-    firsts, seconds = [], []
-    for first, second in ((va, vb), (vb, va)):
-        for f in range(centre - w, centre + w + 1):
-            k2 = second.index_of(f)
-            if k2 is None:
-                continue
-            for f1 in range(f - lag, f):
-                k1 = first.index_of(f1)
-                if k1 is not None:
-                    firsts.append(first.footprint_m[k1])
-                    seconds.append(second.footprint_m[k2])
-    if not firsts:
+    pairs = [
+        (vs[a].footprint_m[at[a][f1]], vs[1 - a].footprint_m[at[1 - a][f]])
+        for a in (0, 1)
+        for f in range(centre - w, centre + w + 1)
+        if f in at[1 - a]
+        for f1 in range(f - lag, f)
+        if f1 in at[a]
+    ]
+    if not pairs:
         return False
-    return bool(quads_touch(np.asarray(firsts, dtype=np.float64), np.asarray(seconds, dtype=np.float64)).any())
+    q = np.asarray(pairs, dtype=np.float64)  # (P, 2, 4, 2)
+    return bool(quads_touch(q[:, 0], q[:, 1]).any())
 
 
 def _distances(sc: SceneScore, truth: SceneTruth, truth_dir: Path, analyze_dir: Path) -> None:

@@ -382,9 +382,9 @@ class CameraPipeline:
             inside = (np.abs(p[:, 0] - (b[:, 0] + b[:, 2]) / 2) <= (0.5 + grow) * w) & (
                 np.abs(p[:, 1] - (b[:, 1] + b[:, 3]) / 2) <= (0.5 + grow) * h
             )
-            # (NaN, above the horizon or behind the camera, is out of range too)
-            std = road_noise_std(self.cal, np.where(inside[:, None], p, 0.0), self.config.measurement_px)
-            inside &= std[:, 0] <= self.config.max_measurement_std_m
+            if inside.any():  # (a NaN std, above the horizon, is out of range too)
+                std = road_noise_std(self.cal, p[inside], self.config.measurement_px)
+                inside[inside] = std[:, 0] <= self.config.max_measurement_std_m
             if not inside.all():
                 keep = np.ones(len(batch), dtype=bool)
                 keep[check[~inside]] = False
