@@ -8,6 +8,7 @@ from collections.abc import Sequence
 from dataclasses import dataclass, field
 
 import numpy as np
+from scipy.optimize import linear_sum_assignment
 
 from service.box3d import Box3D, boxes3d_from_contours, road_corners_m
 from service.calibration import Calibration
@@ -72,6 +73,14 @@ class PipelineConfig:
     switch_sigmas: float = 5.0
     switch_fixes: int = 2
     switch_hold_s: float = 0.5
+    # A track starting where a lost vehicle was due (the tracker lost it: its image box drifted while
+    # it was missed for a few frames, or hidden in another's blob) is that vehicle: its first fix
+    # within `relink_chi2` (squared Mahalanobis, 2 dof: 99 %) of the lost vehicle's predicted
+    # position, nearer than `switch_min_jump_m` (what the switch test calls the same vehicle), and of
+    # its size, it takes the lost vehicle's id and course.  Only vehicles last measured at most
+    # `relink_gap_s` ago, with a course (`min_report_obs` fixes); 0 disables.
+    relink_gap_s: float = 1.0
+    relink_chi2: float = 9.21
     # A vehicle tracked in the picture but not measured (cut by the frame's edge, in an unsplit blob,
     # missed for a few frames) coasts on the road.  It is reported only while its road estimate
     # projects into its image box grown by this many box sizes on each side: once the two disagree
@@ -313,10 +322,7 @@ class CameraPipeline:
         """Whether footprint `fp` has the size this track has shown so far (and remember it)."""
         cfg = self.config
         size = np.ptp(fp, axis=0)  # road-aligned box: extent along and across the road
-        ok = True
-        if len(rec.dims) >= cfg.dims_history:
-            med = np.median(np.asarray(rec.dims), axis=0)
-            ok = bool(np.all(np.abs(size - med) <= np.maximum(cfg.dims_tolerance * med, cfg.dims_floor_m)))
+        ok = len(rec.dims) < cfg.dims_history or self._same_size(rec, fp)
         if not ok and rec.size_rejects < cfg.dims_max_rejects:
             rec.size_rejects += 1
             return False
@@ -345,6 +351,7 @@ class CameraPipeline:
             for tr in tracks:
                 if tr.id == old:
                     tr.id = new
+        self._relink(tracks, measured, t)
         if measured:
             ids = np.fromiter(measured, dtype=np.int64, count=len(measured))
             xy = np.stack([measured[i][0] for i in ids.tolist()])
@@ -359,6 +366,64 @@ class CameraPipeline:
             self.kinematics, report, rel, classes, self.horizons, min_obs=self.config.min_report_obs
         )
         return self._seen_where_estimated(batch, tracks, measured)
+
+    def _relink(self, tracks: list[Track], measured: dict[int, tuple[np.ndarray, np.ndarray]], t: float) -> None:
+        """New tracks that continue a lost vehicle's course take its id (`relink_*`): in the tracker,
+        the records, ``measured`` and ``tracks`` (whose lost entry, if it was coasting there, goes)."""
+        cfg = self.config
+        if cfg.relink_gap_s <= 0 or self._kin_t is None or t <= self._kin_t:
+            return
+        known = self.kinematics.ids
+        known_set = set(known.tolist())
+        new = [i for i in measured if i not in known_set]
+        if not new or not known.size:
+            return
+        seen = {tr.id for tr in tracks if tr.time_since_update == 0}
+        st = self.kinematics.state(known)
+        lost = known[
+            (t - st.t <= cfg.relink_gap_s)
+            & (st.n_obs >= cfg.min_report_obs)
+            & np.array([i not in seen and i not in measured for i in known.tolist()], dtype=bool)
+        ]
+        if not lost.size:
+            return
+        mean, cov = self._predicted_now(lost, t)
+        xy = np.stack([measured[i][0] for i in new])
+        R = _noise_cov([measured[i][1] for i in new])
+        d = xy[:, None, :] - mean[None, :, :]  # (new, lost, 2)
+        S = cov[None, :, :, :] + R[:, None, :, :]
+        m2 = np.einsum("nla,nlab,nlb->nl", d, np.linalg.inv(S), d)
+        ok = (m2 <= cfg.relink_chi2) & (np.hypot(d[..., 0], d[..., 1]) <= cfg.switch_min_jump_m)
+        for a, b in zip(*np.nonzero(ok), strict=True):  # (a size that is not the lost vehicle's: another)
+            rec = self.records.get(int(lost[b]))
+            ok[a, b] = rec is None or self._same_size(rec, self.records[new[a]].footprint_rel)
+        if not ok.any():
+            return
+        r, c = linear_sum_assignment(np.where(ok, m2, 1e9))
+        for a, b in zip(r.tolist(), c.tolist(), strict=True):
+            if not ok[a, b]:
+                continue
+            nid, oid = new[a], int(lost[b])
+            self.tracker.adopt(nid, oid)
+            measured[oid] = measured.pop(nid)
+            rec = self.records.pop(nid)
+            old = self.records.get(oid)
+            if old is not None:
+                rec.dims = [*old.dims, *rec.dims]
+            self.records[oid] = rec
+            tracks[:] = [tr for tr in tracks if tr.id != oid]
+            for tr in tracks:
+                if tr.id == nid:
+                    tr.id = oid
+
+    def _same_size(self, rec: VehicleRecord, fp: np.ndarray) -> bool:
+        """Whether a footprint (4,2) has the size track record ``rec`` has shown (`dims_tolerance`)."""
+        cfg = self.config
+        if not rec.dims:
+            return True
+        med = np.median(np.asarray(rec.dims), axis=0)
+        gap = np.abs(np.ptp(fp, axis=0) - med)
+        return bool(np.all(gap <= np.maximum(cfg.dims_tolerance * med, cfg.dims_floor_m)))
 
     def _seen_where_estimated(
         self, batch: VehicleBatch, tracks: list[Track], measured: dict[int, tuple[np.ndarray, np.ndarray]]

@@ -399,6 +399,27 @@ class Tracker:
         raise KeyError(f"Tracker.split: no live track with id {track_id}")
 
     # ------------------------------------------------------------------ internals
+    def adopt(self, track_id: int, as_id: int) -> None:
+        """Let the live track ``track_id`` go on as the track ``as_id``, which it is found to continue.
+
+        For a caller that tells, by other means than the image (the vehicle's course on the road),
+        that a track just started is a vehicle the tracker lost: the lost track, if still coasting,
+        ends here (not listed in ``removed_ids``: its identity lives on), and the new one takes its
+        id, its class votes and its hits.
+        """
+        new = next((s for s in self._tracks if s.id == track_id), None)
+        if new is None:
+            raise KeyError(f"Tracker.adopt: no live track with id {track_id}")
+        old = next((s for s in self._tracks if s.id == as_id), None)
+        if old is not None:
+            if old.time_since_update == 0:
+                raise ValueError(f"Tracker.adopt: track {as_id} was matched this frame; it is not lost")
+            new.cls_votes += old.cls_votes
+            new.hits += old.hits
+            self._tracks.remove(old)
+            self._stack = None  # (one filter fewer: stack them all next frame)
+        new.id = as_id
+
     def _validate(self, detections: Sequence[Detection]) -> tuple[np.ndarray, np.ndarray]:
         if isinstance(detections, Detection) or not isinstance(detections, Sequence):
             raise TypeError(f"Tracker.update expects a list of Detection, got {type(detections).__name__}")

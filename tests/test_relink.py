@@ -1,0 +1,121 @@
+"""A track that starts where a vehicle the tracker lost was due continues that vehicle (PipelineConfig.relink_*)."""
+
+from __future__ import annotations
+
+from dataclasses import dataclass
+
+import cv2
+import numpy as np
+import pytest
+
+from service.geometry import road_to_image
+from service.pipeline import CameraPipeline, PipelineConfig
+from service.synth.camera import SynthCamera
+from service.tracking import Tracker
+from service.types import Detection
+
+FPS = 25.0
+SECONDS = 3.5
+# 0.8 s unseen (a passing truck hides it): at 30 m/s the image tracker's coasting box has lost it by then.
+GAP = set(range(20, 40))
+
+
+@dataclass
+class _Car:
+    x0: float  # road position at t = 0, m
+    y: float
+    speed: float  # m/s along the road
+    length: float = 4.5
+    width: float = 1.8
+    frames: set[int] | None = None  # frames it is seen in (None: all)
+
+
+class _Camera:
+    """Detector at the camera's edge: each car's box outline, in the frames it is seen in."""
+
+    def __init__(self, cal, cars: list[_Car]) -> None:
+        self.cal, self.cars = cal, cars
+
+    def detect(self, frame: np.ndarray, t: float) -> list[Detection]:
+        k = int(round(t * FPS))
+        out = []
+        for c in self.cars:
+            if c.frames is not None and k not in c.frames:
+                continue
+            centre = np.array([c.x0 + c.speed * t, c.y, 0.0])
+            off = np.array(
+                np.meshgrid([-c.length / 2, c.length / 2], [-c.width / 2, c.width / 2], [0.0, 1.5], indexing="ij")
+            )
+            pts = road_to_image(self.cal, centre[None, :] + off.reshape(3, -1).T)
+            hull = cv2.convexHull(pts.astype(np.float32)).reshape(-1, 2).astype(np.float64)
+            box = np.concatenate([pts.min(axis=0), pts.max(axis=0)])
+            out.append(Detection(box=box, score=0.9, cls="car", contour=hull))
+        return out
+
+
+def _run(cars: list[_Car], config: PipelineConfig) -> list[dict[int, tuple[float, float]]]:
+    """Per frame: reported vehicle id -> (x_m, speed km/h)."""
+    cal = SynthCamera(width=1280, height=720, height_m=8.0, pitch_deg=20.0, yaw_deg=-8.0, fov_deg=60.0).calibration()
+    pipe = CameraPipeline(cal, _Camera(cal, cars), config)
+    frame = np.zeros((720, 1280, 3), np.uint8)
+    return [
+        {v.id: (v.x_m, v.speed_kmh) for v in pipe.process(frame, k / FPS, k).state.vehicles}
+        for k in range(int(SECONDS * FPS))
+    ]
+
+
+def _ids(states: list[dict]) -> set[int]:
+    return {i for s in states for i in s}
+
+
+def _hidden_car() -> _Car:
+    return _Car(x0=30.0, y=0.0, speed=30.0, frames=set(range(int(SECONDS * FPS))) - GAP)
+
+
+def test_a_vehicle_lost_by_the_image_tracker_keeps_its_id_and_course() -> None:
+    # Without relinking the car comes back from behind the truck as a second vehicle ...
+    assert len(_ids(_run([_hidden_car()], PipelineConfig(relink_gap_s=0.0)))) == 2
+    states = _run([_hidden_car()], PipelineConfig())
+    # ... with it, one vehicle throughout, reported again from its first fix after the gap, its speed right
+    # at once (the course it had, not a young track's first guesses).
+    assert len(_ids(states)) == 1
+    (car,) = _ids(states)
+    back = max(GAP) + 1
+    first = next(k for k in range(back, len(states)) if car in states[k])
+    assert first <= back + 3  # (the new image track's confirmation hits)
+    assert max(abs(s[car][1] - 108.0) for s in states[first:]) < 2.0
+
+
+def test_a_vehicle_elsewhere_or_of_another_size_is_not_the_lost_one() -> None:
+    # A car entering in the other direction during the gap, and a truck turning up where the lost car is
+    # due (its size is not the car's), are new vehicles; the lost car's id is no one's after the gap.
+    newcomer = _Car(x0=90.0, y=-3.5, speed=-25.0, frames=set(range(30, int(SECONDS * FPS))))
+    hidden = _Car(x0=30.0, y=0.0, speed=30.0, frames=set(range(20)))
+    truck = _Car(x0=30.0, y=0.0, speed=30.0, length=12.0, width=2.5, frames=set(range(40, int(SECONDS * FPS))))
+    states = _run([hidden, newcomer, truck], PipelineConfig())
+    before = _ids(states[:20])
+    assert len(before) == 1
+    (lost,) = before
+    after = _ids(states[45:])
+    assert len(after) == 2 and lost not in after
+
+
+def test_tracker_adopt_ends_the_lost_track_and_hands_on_its_id() -> None:
+    tr = Tracker()
+    a = [Detection(box=np.array([100.0, 100.0, 160.0, 140.0]), score=0.9, cls="car")]
+    b = [Detection(box=np.array([400.0, 300.0, 480.0, 350.0]), score=0.9, cls="truck")]
+    for k in range(5):
+        out = tr.update(a, k / FPS)
+    (old,) = out  # confirmed by now
+    for k in range(5, 9):  # a unseen: it coasts; b starts a track
+        out = tr.update(b, k / FPS)
+    (new,) = [t for t in out if t.id != old.id]
+    with pytest.raises(ValueError, match="not lost"):
+        tr.adopt(old.id, new.id)  # (new was matched this frame)
+    tr.adopt(new.id, old.id)
+    assert [t.id for t in tr.live_tracks()] == [old.id]
+    (again,) = tr.update(b, 9 / FPS)
+    assert again.id == old.id and again.hits == old.hits + new.hits + 1
+    assert tr.removed_ids == []
+    with pytest.raises(KeyError, match="no live track"):
+        tr.adopt(new.id, old.id)
