@@ -77,7 +77,9 @@ class DangerConfig(BaseModel):
     )
     blur_sigmas: Pos = Field(3.5, description="occupancy window reaches this many sigmas beyond the footprint")
     candidate_sigmas: Pos = Field(
-        2.0, description="vehicles are mapped only where their footprint plus this many sigmas meets another's"
+        2.0,
+        description="two vehicles are mapped only while their footprints are nearer than this many sigmas of"
+        " their relative position (per axis): farther apart they overlap with under 2.3 % probability (at 2)",
     )
     max_window_m: Pos = Field(40.0, description="largest occupancy window side (bounds the cost)")
 

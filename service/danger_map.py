@@ -325,16 +325,29 @@ def _occupancy(fp: np.ndarray, cov: np.ndarray, cfg: DangerConfig) -> _Windows:
     return _Windows(np.concatenate(parts), base, rows_k, cols_k, i0_k)
 
 
-def _groups(lo: np.ndarray, hi: np.ndarray) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
-    """Vehicles whose boxes [lo, hi] (K horizons, N, 2) overlap another's at the same horizon, grouped
+def _close_pairs(lo: np.ndarray, hi: np.ndarray, var: np.ndarray, sigmas: float) -> np.ndarray:
+    """Which pairs of footprint boxes [lo, hi] (K horizons, N, 2), their centres uncertain by per-axis
+    variances ``var`` (K, N, 2), may overlap: (K, N, N) bool, upper triangle (i < j) only.
+
+    Two vehicles can both occupy a cell only if their footprints overlap, and they overlap only if
+    their relative shift bridges the gap between their boxes on both axes; on an axis it is a
+    Gaussian of variance var_i + var_j.  A pair farther apart than ``sigmas`` of that on either axis
+    makes no danger above the one-sided tail there (2.3 % at 2 sigmas) anywhere.  (Each vehicle's
+    box grown by ``sigmas`` of its own, the test this replaced, kept pairs up to sigma_i + sigma_j
+    apart: as sure, but up to 1.4 times as far, and so twice as many pairs of followers at 1.5 s.)
+    """
+    gap = np.maximum(lo[:, None, :, :] - hi[:, :, None, :], lo[:, :, None, :] - hi[:, None, :, :])  # (K,N,N,2)
+    reach2 = (sigmas * sigmas) * (var[:, :, None, :] + var[:, None, :, :])
+    close = np.all((gap <= 0.0) | (gap * gap <= reach2), axis=-1)
+    return np.triu(close, k=1)
+
+
+def _groups(close: np.ndarray) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+    """Vehicles in a close pair (`_close_pairs`, (K horizons, N, N) upper triangle) at one horizon, grouped
     transitively.  Returns (horizon index, vehicle index, group label) of every member.
     """
-    k, n = lo.shape[:2]
-    lx, ly, hx, hy = lo[..., 0], lo[..., 1], hi[..., 0], hi[..., 1]
-    ov = (lx[:, :, None] <= hx[:, None, :]) & (lx[:, None, :] <= hx[:, :, None])
-    ov &= ly[:, :, None] <= hy[:, None, :]
-    ov &= ly[:, None, :] <= hy[:, :, None]
-    kk, a, b = np.nonzero(np.triu(ov, k=1))
+    k, n = close.shape[:2]
+    kk, a, b = np.nonzero(close)
     if len(kk) == 0:
         e = np.zeros(0, dtype=np.int64)
         return e, e, e
@@ -473,16 +486,15 @@ def danger_map(batch: VehicleBatch, cfg: DangerConfig | None = None, keep_grid: 
     n = len(batch)
     if n < 2 or k == 0:
         return DangerMapResult(hz, peak, peak_xy)
-    # Candidates of every horizon, grouped by overlap; all rasterised and blurred in one batch.
-    # Danger needs two vehicles likely on one cell: beyond candidate_sigmas a vehicle's occupancy is
-    # below a few per cent, so only vehicles whose such boxes overlap another's are mapped.
+    # Candidates of every horizon, grouped by closeness; all rasterised and blurred in one batch.
+    # Danger needs two vehicles likely on one cell: only pairs whose footprints overlap with more than
+    # a few per cent probability (candidate_sigmas, `_close_pairs`) are mapped.
     shift = batch.pred_mean[:, hz_idx] - batch.pos[:, None, :]  # (N, K, 2)
     cov_k = batch.pred_cov[:, hz_idx]  # (N, K, 2, 2)
-    sig = np.sqrt(np.maximum(np.stack([cov_k[..., 0, 0], cov_k[..., 1, 1]], axis=-1), 0.0))  # (N, K, 2)
-    reach = cfg.candidate_sigmas * sig
-    lo = (batch.footprint.min(axis=1)[:, None, :] + shift - reach).transpose(1, 0, 2)  # (K, N, 2)
-    hi = (batch.footprint.max(axis=1)[:, None, :] + shift + reach).transpose(1, 0, 2)
-    cand_k, owner_all, group_all = _groups(lo, hi)
+    var = np.maximum(np.stack([cov_k[..., 0, 0], cov_k[..., 1, 1]], axis=-1), 0.0).transpose(1, 0, 2)  # (K, N, 2)
+    lo = (batch.footprint.min(axis=1)[:, None, :] + shift).transpose(1, 0, 2)  # (K, N, 2)
+    hi = (batch.footprint.max(axis=1)[:, None, :] + shift).transpose(1, 0, 2)
+    cand_k, owner_all, group_all = _groups(_close_pairs(lo, hi, var, cfg.candidate_sigmas))
     if len(owner_all) == 0:
         return DangerMapResult(hz, peak, peak_xy)
     n_groups = int(group_all.max()) + 1

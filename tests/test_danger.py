@@ -520,3 +520,25 @@ def test_batch_from_state_leaves_out_vehicles_with_too_few_fixes():
     np.testing.assert_allclose(b.vel, kin.state([1, 2]).vel)
     none = batch_from_state(kin, [3], rel[:1], ["bus"], np.array([0.5]), min_obs=3)
     assert len(none) == 0
+
+
+@pytest.mark.parametrize("sigma0", [0.3, 1.0, 2.5])
+def test_pairs_left_out_of_the_map_make_less_danger_than_the_candidate_bound(sigma0: float) -> None:
+    """Two vehicles in one lane, standing, their centres uncertain by sigma0 each: the map leaves them
+    out once their gap exceeds candidate_sigmas of the relative position's sigma (sqrt 2 sigma0); mapped
+    anyway (a huge candidate_sigmas), such a pair's danger is under the one-sided tail there, and a
+    pair just inside the bound is mapped."""
+    cfg = DangerConfig()
+    everything = DangerConfig(candidate_sigmas=50.0)
+    bound_gap = cfg.candidate_sigmas * np.sqrt(2.0) * sigma0
+    hz = (0.12,)
+
+    def pair(gap: float) -> VehicleBatch:
+        return batch([[0, 0], [L + gap, 0]], [[0, 0], [0, 0]], horizons=hz, sigma0_m=sigma0, sigma_rate_mps=0.0)
+
+    outside, inside = pair(1.02 * bound_gap), pair(0.98 * bound_gap)
+    assert danger_map(outside, cfg).max_danger == 0.0
+    assert 0.0 < danger_map(outside, everything).max_danger < float(ndtr(-cfg.candidate_sigmas))
+    assert danger_map(inside, cfg).max_danger == danger_map(inside, everything).max_danger > 0.0
+    # The test it replaced (each box grown by 2 of its own sigmas) mapped pairs up to 2 x 2 sigma0 apart.
+    assert bound_gap < 2 * cfg.candidate_sigmas * sigma0

@@ -14,7 +14,7 @@ import pytest
 from kin_reference import _full_mats
 
 from service.danger_config import DangerConfig
-from service.danger_map import _groups, danger_map
+from service.danger_map import _close_pairs, _groups, danger_map
 from service.gaps import pair_gaps, quad_distance
 from service.kinematics import KinematicsConfig, RoadKinematics, _kf_step, _unique_steps
 from service.safety import VehicleBatch, _ray_hits, box_footprint, inside_convex, pair_measures, swept_ttc
@@ -140,7 +140,7 @@ def test_inside_convex_is_the_signed_area_test_on_a_lattice_with_points_on_the_e
 
 
 def _groups_ref(lo: np.ndarray, hi: np.ndarray) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
-    """The union-find over every overlapping pair, without the fast path for disjoint pairs."""
+    """The union-find over every overlapping pair of boxes, without the fast path for disjoint pairs."""
     n = lo.shape[1]
     lx, ly, hx, hy = lo[..., 0], lo[..., 1], hi[..., 0], hi[..., 1]
     ov = (lx[:, :, None] <= hx[:, None, :]) & (lx[:, None, :] <= hx[:, :, None])
@@ -170,7 +170,8 @@ def test_groups_fast_path_for_disjoint_pairs_labels_as_the_union_find(size: floa
     for _ in range(20):
         lo = rng.uniform(0, 100, (4, 30, 2))
         hi = lo + rng.uniform(0.1, size, (4, 30, 2))
-        got, ref = _groups(lo, hi), _groups_ref(lo, hi)
+        # (sure positions: close pairs are the overlapping boxes)
+        got, ref = _groups(_close_pairs(lo, hi, np.zeros_like(lo), 2.0)), _groups_ref(lo, hi)
         for g, r in zip(got, ref, strict=True):
             np.testing.assert_array_equal(g, r)
 
