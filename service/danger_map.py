@@ -336,9 +336,14 @@ def _close_pairs(lo: np.ndarray, hi: np.ndarray, var: np.ndarray, sigmas: float)
     box grown by ``sigmas`` of its own, the test this replaced, kept pairs up to sigma_i + sigma_j
     apart: as sure, but up to 1.4 times as far, and so twice as many pairs of followers at 1.5 s.)
     """
-    gap = np.maximum(lo[:, None, :, :] - hi[:, :, None, :], lo[:, :, None, :] - hi[:, None, :, :])  # (K,N,N,2)
-    reach2 = (sigmas * sigmas) * (var[:, :, None, :] + var[:, None, :, :])
-    close = np.all((gap <= 0.0) | (gap * gap <= reach2), axis=-1)
+    close = None
+    s2 = sigmas * sigmas
+    for ax in (0, 1):  # (axis by axis: 4x cheaper than the (K, N, N, 2) arrays and np.all over the last)
+        lo_a, hi_a, var_a = lo[..., ax], hi[..., ax], var[..., ax]
+        gap = np.maximum(lo_a[:, None, :] - hi_a[:, :, None], lo_a[:, :, None] - hi_a[:, None, :])  # (K, N, N)
+        np.maximum(gap, 0.0, out=gap)  # (boxes that overlap on this axis: no gap)
+        near = gap * gap <= s2 * (var_a[:, :, None] + var_a[:, None, :])
+        close = near if close is None else close & near
     return np.triu(close, k=1)
 
 
