@@ -33,7 +33,11 @@ class DangerConfig(BaseModel):
     close_following_sustain_s: NonNeg = Field(2.0, description="headway must stay low this long")
     min_conflict_speed_kmh: NonNeg = Field(10.0, description="pairs whose faster vehicle is slower raise nothing")
     conflict_sustain_s: NonNeg = Field(0.2, description="TTC/DRAC must stay beyond threshold this long")
-    min_obs: Annotated[int, Field(ge=1)] = Field(3, description="tracks with fewer observations raise nothing")
+    min_obs: Annotated[int, Field(ge=1)] = Field(
+        6,
+        description="tracks with fewer observations raise nothing: a young track's velocity is mostly its prior"
+        " (as for predict_min_obs), and TTC, PET, DRAC, headway and speed all rest on it",
+    )
     grace_s: NonNeg = Field(0.3, description="a condition may lapse this long without resetting its timer")
     # conflict type by angle between headings (SSAM): rear-end below the first, crossing above the second
     rear_end_max_deg: Annotated[float, Field(gt=0, lt=180)] = 30.0

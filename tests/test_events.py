@@ -652,3 +652,24 @@ def test_no_crash_is_predicted_from_a_coasting_track():
                 b.n_obs[0] = cfg.predict_min_obs
             alerts += engine.step(k, t, b)
         assert len({a.id for a in of(alerts, "crash_predicted")}) == predicted, coast  # incidents
+
+
+def test_a_young_track_raises_no_conflict_until_its_velocity_rests_on_min_obs_fixes():
+    """A track younger than `min_obs` fixes has a velocity that is still mostly its prior (on the synthetic
+    suite such tracks made seven PET "crossings" on straight roads, three at 136-204 km/h): the near miss
+    between a mature follower and a leader whose track stays that young raises nothing; once it matures it
+    does."""
+    cfg = DangerConfig()
+    assert cfg.min_obs == cfg.predict_min_obs  # conflicts and crash warnings trust the same tracks
+
+    def alerts_with_leader_fixes(cap: int) -> list[Alert]:
+        engine = EventEngine(cfg, camera="cam1")
+        out: list[Alert] = []
+        for k in range(int(round(6.0 / DT)) + 1):
+            b = make_batch(near_miss(k * DT), n_obs=k + 1)
+            b.n_obs[1] = min(b.n_obs[1], cap)
+            out += engine.step(k, k * DT, b)
+        return out
+
+    assert not of(alerts_with_leader_fixes(cfg.min_obs - 1), "conflict")
+    assert of(alerts_with_leader_fixes(cfg.min_obs), "conflict")
