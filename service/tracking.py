@@ -398,7 +398,6 @@ class Tracker:
                 return s.id
         raise KeyError(f"Tracker.split: no live track with id {track_id}")
 
-    # ------------------------------------------------------------------ internals
     def adopt(self, track_id: int, as_id: int) -> None:
         """Let the live track ``track_id`` go on as the track ``as_id``, which it is found to continue.
 
@@ -420,6 +419,7 @@ class Tracker:
             self._stack = None  # (one filter fewer: stack them all next frame)
         new.id = as_id
 
+    # ------------------------------------------------------------------ internals
     def _validate(self, detections: Sequence[Detection]) -> tuple[np.ndarray, np.ndarray]:
         if isinstance(detections, Detection) or not isinstance(detections, Sequence):
             raise TypeError(f"Tracker.update expects a list of Detection, got {type(detections).__name__}")
