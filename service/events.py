@@ -416,7 +416,10 @@ class EventEngine:
             # vehicles on other courses it mostly measures how far a constant velocity is extrapolated.
             following = pm.angle < cfg.rear_end_max_deg
             # (NaN DRAC compares False, as zero does against the positive drac_mps2: no nan_to_num needed)
-            hit = gate & upper_triangle(n) & ((pm.ttc <= cfg.ttc_s) | (following & (pm.drac >= cfg.drac_mps2)))
+            # Touching footprints are a contact, the crash detector's business, not a near miss (SSAM's
+            # conflicts have TTC > 0): merged blobs' tracks touch for seconds with TTC 0.
+            apart = pm.gap > cfg.contact_gap_m
+            hit = gate & apart & upper_triangle(n) & ((pm.ttc <= cfg.ttc_s) | (following & (pm.drac >= cfg.drac_mps2)))
             for i, j in zip(*(k.tolist() for k in np.nonzero(hit)), strict=True):
                 if pm.angle[i, j] >= cfg.opposite_min_deg and not self._paths_meet(batch, i, j):
                     continue  # oncoming traffic passing in its own lane
@@ -447,6 +450,8 @@ class EventEngine:
                 continue
             if not (valid[i] and valid[j] and max(speed[i], speed[j]) >= cfg.min_conflict_speed_kmh / KMH):
                 continue
+            if pm.gap[i, j] <= cfg.contact_gap_m:
+                continue  # (touching: a contact, as above)
             key = ("conflict", *sorted((ev.first, ev.second)))
             m = self._pair_dict(batch, pm, i, j)
             m["pet_s"] = ev.pet_s

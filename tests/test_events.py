@@ -673,3 +673,20 @@ def test_a_young_track_raises_no_conflict_until_its_velocity_rests_on_min_obs_fi
 
     assert not of(alerts_with_leader_fixes(cfg.min_obs - 1), "conflict")
     assert of(alerts_with_leader_fixes(cfg.min_obs), "conflict")
+
+
+def test_touching_tracks_are_a_contact_not_a_conflict():
+    """Two tracks on one merged blob touch for seconds, their courses converging by box noise (TTC 0 while
+    "approaching"): that is the crash detector's to judge (no impact here: no crash), not a near miss."""
+
+    def merged(t: float) -> list[tuple[float, ...]]:
+        return [(1, 25 * t, 0.0, 25, 0.0, 0, 0), (2, 25 * t + 1.0, W, 25, -0.3, 0, 0)]
+
+    alerts, engine = run(merged, 4.0)
+    assert not of(alerts, "conflict") and not of(alerts, "crash_detected")
+    assert engine.ssam_csv().strip().count("\n") == 0  # (the header only)
+    # The same pair 0.5 m apart and closing is a conflict (TTC under 1.5 s).
+    alerts, _ = run(
+        lambda t: [(1, 25 * t, 0.0, 25, 0.0, 0, 0), (2, 25 * t + 1.0, W + 0.5 - 0.4 * t, 25, -0.4, 0, 0)], 1.0
+    )
+    assert of(alerts, "conflict")

@@ -465,7 +465,13 @@ class _RefEngine(EventEngine):
             # DRAC is a car-following measure (the follower's braking to match the leader); between
             # vehicles on other courses it mostly measures how far a constant velocity is extrapolated.
             following = pm.angle < cfg.rear_end_max_deg
-            hit = gate & ((pm.ttc <= cfg.ttc_s) | (following & (np.nan_to_num(pm.drac, nan=0.0) >= cfg.drac_mps2)))
+            # (the rule since: touching pairs raise no conflict, left to the crash detector)
+            apart = pm.gap > cfg.contact_gap_m
+            hit = (
+                gate
+                & apart
+                & ((pm.ttc <= cfg.ttc_s) | (following & (np.nan_to_num(pm.drac, nan=0.0) >= cfg.drac_mps2)))
+            )
             for i, j in zip(*(k.tolist() for k in np.nonzero(np.triu(hit, k=1))), strict=True):
                 if pm.angle[i, j] >= cfg.opposite_min_deg and not self._paths_meet(batch, i, j):
                     continue  # oncoming traffic passing in its own lane
@@ -495,6 +501,8 @@ class _RefEngine(EventEngine):
             if i is None or j is None or ev.pet_s > cfg.pet_s or ev.angle_deg < cfg.rear_end_max_deg:
                 continue
             if not (valid[i] and valid[j] and max(speed[i], speed[j]) >= cfg.min_conflict_speed_kmh / KMH):
+                continue
+            if pm.gap[i, j] <= cfg.contact_gap_m:
                 continue
             key = ("conflict", *sorted((ev.first, ev.second)))
             m = self._pair_dict(batch, pm, i, j)
