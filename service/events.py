@@ -403,6 +403,12 @@ class EventEngine:
         index = {int(v): k for k, v in enumerate(ids.tolist())}
         speed = batch.speed
         valid = batch.n_obs >= cfg.min_obs
+        # Far away (a pixel is metres of road) a PET over 0.5 m cells or a TTC is the position noise's.
+        placed = (
+            _std_within(batch.pred_cov[:, 0], cfg.conflict_max_pos_std_m)
+            if batch.pred_cov.shape[1]
+            else np.ones(n, dtype=bool)
+        )
         self._remember(t, batch)
         pm = measures.pairs
 
@@ -419,7 +425,14 @@ class EventEngine:
             # Touching footprints are a contact, the crash detector's business, not a near miss (SSAM's
             # conflicts have TTC > 0): merged blobs' tracks touch for seconds with TTC 0.
             apart = pm.gap > cfg.contact_gap_m
-            hit = gate & apart & upper_triangle(n) & ((pm.ttc <= cfg.ttc_s) | (following & (pm.drac >= cfg.drac_mps2)))
+            hit = (
+                gate
+                & apart
+                & placed[:, None]
+                & placed[None, :]
+                & upper_triangle(n)
+                & ((pm.ttc <= cfg.ttc_s) | (following & (pm.drac >= cfg.drac_mps2)))
+            )
             for i, j in zip(*(k.tolist() for k in np.nonzero(hit)), strict=True):
                 if pm.angle[i, j] >= cfg.opposite_min_deg and not self._paths_meet(batch, i, j):
                     continue  # oncoming traffic passing in its own lane
@@ -450,8 +463,8 @@ class EventEngine:
                 continue
             if not (valid[i] and valid[j] and max(speed[i], speed[j]) >= cfg.min_conflict_speed_kmh / KMH):
                 continue
-            if pm.gap[i, j] <= cfg.contact_gap_m:
-                continue  # (touching: a contact, as above)
+            if pm.gap[i, j] <= cfg.contact_gap_m or not (placed[i] and placed[j]):
+                continue  # (touching: a contact; or placed too loosely: as above)
             key = ("conflict", *sorted((ev.first, ev.second)))
             m = self._pair_dict(batch, pm, i, j)
             m["pet_s"] = ev.pet_s

@@ -24,12 +24,16 @@ DT = 0.04  # 25 fps
 Scene = Callable[[float], list[tuple[float, ...]]]
 
 
-def make_batch(rows: list[tuple[float, ...]], n_obs: int, predict_acc: bool = True) -> VehicleBatch:
+def make_batch(
+    rows: list[tuple[float, ...]], n_obs: int, predict_acc: bool = True, sigma0_m: float = 0.1
+) -> VehicleBatch:
     arr = np.asarray(rows, dtype=float).reshape(-1, 7)
     ids, pos, vel, acc = arr[:, 0].astype(int), arr[:, 1:3], arr[:, 3:5], arr[:, 5:7]
     heading = np.array([math.atan2(v[1], v[0]) if np.hypot(*v) > 0.1 else 0.0 for v in vel])
     fp = np.stack([box_footprint(p, L, W, h) for p, h in zip(pos, heading, strict=True)]).reshape(-1, 4, 2)
-    return VehicleBatch.from_kinematics(ids, pos, vel, fp, n_obs=n_obs, acc=acc if predict_acc else None)
+    return VehicleBatch.from_kinematics(
+        ids, pos, vel, fp, n_obs=n_obs, acc=acc if predict_acc else None, sigma0_m=sigma0_m
+    )
 
 
 def run(scene: Scene, duration: float, cfg: DangerConfig | None = None, **kw) -> tuple[list[Alert], EventEngine]:
@@ -690,3 +694,14 @@ def test_touching_tracks_are_a_contact_not_a_conflict():
         lambda t: [(1, 25 * t, 0.0, 25, 0.0, 0, 0), (2, 25 * t + 1.0, W + 0.5 - 0.4 * t, 25, -0.4, 0, 0)], 1.0
     )
     assert of(alerts, "conflict")
+
+
+def test_vehicles_placed_worse_than_a_metre_raise_no_conflict():
+    """Far away a pixel is metres of road: a PET over 0.5 m cells, or a TTC, between positions that uncertain
+    says more of the noise than of the drivers. The crossing and the near miss raise their conflicts with
+    positions known to 0.1 m, none with 1.2 m."""
+    cfg = DangerConfig()
+    assert cfg.conflict_max_pos_std_m < 1.2
+    for scene, seconds in ((crossing(1.0), 5.0), (near_miss, 6.0)):
+        assert of(run(scene, seconds)[0], "conflict")
+        assert not of(run(scene, seconds, sigma0_m=1.2)[0], "conflict")

@@ -465,8 +465,10 @@ class _RefEngine(EventEngine):
             # DRAC is a car-following measure (the follower's braking to match the leader); between
             # vehicles on other courses it mostly measures how far a constant velocity is extrapolated.
             following = pm.angle < cfg.rear_end_max_deg
-            # (the rule since: touching pairs raise no conflict, left to the crash detector)
-            apart = pm.gap > cfg.contact_gap_m
+            # (the rules since: touching pairs raise no conflict, left to the crash detector, nor do pairs
+            # whose positions are known worse than conflict_max_pos_std_m)
+            placed = np.sqrt(np.linalg.eigvalsh(batch.pred_cov[:, 0])[:, -1]) <= cfg.conflict_max_pos_std_m
+            apart = (pm.gap > cfg.contact_gap_m) & placed[:, None] & placed[None, :]
             hit = (
                 gate
                 & apart
@@ -502,7 +504,7 @@ class _RefEngine(EventEngine):
                 continue
             if not (valid[i] and valid[j] and max(speed[i], speed[j]) >= cfg.min_conflict_speed_kmh / KMH):
                 continue
-            if pm.gap[i, j] <= cfg.contact_gap_m:
+            if pm.gap[i, j] <= cfg.contact_gap_m or not (placed[i] and placed[j]):
                 continue
             key = ("conflict", *sorted((ev.first, ev.second)))
             m = self._pair_dict(batch, pm, i, j)
