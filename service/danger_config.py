@@ -38,11 +38,6 @@ class DangerConfig(BaseModel):
         description="tracks with fewer observations raise nothing: a young track's velocity is mostly its prior"
         " (as for predict_min_obs), and TTC, PET, DRAC, headway and speed all rest on it",
     )
-    conflict_max_pos_std_m: Pos = Field(
-        1.0,
-        description="conflicts only between vehicles whose positions are known to this (std, at the first"
-        " prediction horizon) or better, as contacts: far away, a PET over 0.5 m cells or a TTC is the noise's",
-    )
     grace_s: NonNeg = Field(0.3, description="a condition may lapse this long without resetting its timer")
     # conflict type by angle between headings (SSAM): rear-end below the first, crossing above the second
     rear_end_max_deg: Annotated[float, Field(gt=0, lt=180)] = 30.0
@@ -125,8 +120,9 @@ class DangerConfig(BaseModel):
     min_impact_dv_kmh: NonNeg = Field(3.0, description="relative speed at contact below this is no impact")
     contact_max_pos_std_m: Pos = Field(
         1.0,
-        description="a contact counts between vehicles whose positions are known to this (std, at the first"
-        " prediction horizon) or better: a fifth of a car; far away or coasting, footprints touch by chance",
+        description="a contact or a conflict counts between vehicles whose positions are known to this (std, at"
+        " the first prediction horizon) or better: a fifth of a car; far away or coasting, footprints touch by"
+        " chance, and a PET over 0.5 m cells or a TTC is the noise's",
     )
     max_contact_overlap: Annotated[float, Field(gt=0, le=1)] = Field(
         0.6,

@@ -403,9 +403,10 @@ class EventEngine:
         index = {int(v): k for k, v in enumerate(ids.tolist())}
         speed = batch.speed
         valid = batch.n_obs >= cfg.min_obs
-        # Far away (a pixel is metres of road) a PET over 0.5 m cells or a TTC is the position noise's.
+        # Far away (a pixel is metres of road) or coasting, a footprint may touch another by chance, and a
+        # PET over 0.5 m cells or a TTC is the position noise's: contacts and conflicts need this.
         placed = (
-            _std_within(batch.pred_cov[:, 0], cfg.conflict_max_pos_std_m)
+            _std_within(batch.pred_cov[:, 0], cfg.contact_max_pos_std_m)
             if batch.pred_cov.shape[1]
             else np.ones(n, dtype=bool)
         )
@@ -441,10 +442,7 @@ class EventEngine:
                     m = self._pair_dict(batch, pm, i, j)
                     self._conflict(out, frame, t, key, m, self._mid(batch, i, j))
             # contacts (crash detection)
-            mature = batch.n_obs >= cfg.contact_min_obs
-            if batch.pred_cov.shape[1]:
-                # Far away (a pixel is metres of road) or coasting, a footprint may touch another by chance.
-                mature &= _std_within(batch.pred_cov[:, 0], cfg.contact_max_pos_std_m)
+            mature = (batch.n_obs >= cfg.contact_min_obs) & placed
             # (after the conflicts: their records may have made some gaps exact)
             touch = gate & upper_triangle(n) & mature[:, None] & mature[None, :] & (pm.gap <= cfg.contact_gap_m)
             for i, j in zip(*(k.tolist() for k in np.nonzero(touch)), strict=True):

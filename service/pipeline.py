@@ -90,6 +90,13 @@ class PipelineConfig:
     coast_box_margin: float | None = 1.0
 
 
+def _retag(tracks: list[Track], old: int, new: int) -> None:
+    """This frame's reported tracks with the id the tracker now gives track ``old``."""
+    for tr in tracks:
+        if tr.id == old:
+            tr.id = new
+
+
 def _noise_cov(noise: list[np.ndarray]) -> np.ndarray:
     """(N,2,2) covariances of fixes given as per-axis stds (2,) or full covariances (2,2)."""
     return np.stack([np.diag(n**2) if n.shape == (2,) else n for n in noise])
@@ -322,7 +329,7 @@ class CameraPipeline:
         """Whether footprint `fp` has the size this track has shown so far (and remember it)."""
         cfg = self.config
         size = np.ptp(fp, axis=0)  # road-aligned box: extent along and across the road
-        ok = len(rec.dims) < cfg.dims_history or self._same_size(rec, fp)
+        ok = len(rec.dims) < cfg.dims_history or self._same_size(rec, size)
         if not ok and rec.size_rejects < cfg.dims_max_rejects:
             rec.size_rejects += 1
             return False
@@ -348,9 +355,7 @@ class CameraPipeline:
             self.kinematics.forget([old])
             for t_h, xy_h, noise_h in held:  # the new vehicle's course starts with its held fixes
                 self._update_kinematics(np.array([new]), t_h, xy_h[None], [noise_h])
-            for tr in tracks:
-                if tr.id == old:
-                    tr.id = new
+            _retag(tracks, old, new)
         self._relink(tracks, measured, t)
         if measured:
             ids = np.fromiter(measured, dtype=np.int64, count=len(measured))
@@ -396,7 +401,7 @@ class CameraPipeline:
         ok = (m2 <= cfg.relink_chi2) & (np.hypot(d[..., 0], d[..., 1]) <= cfg.switch_min_jump_m)
         for a, b in zip(*np.nonzero(ok), strict=True):  # (a size that is not the lost vehicle's: another)
             rec = self.records.get(int(lost[b]))
-            ok[a, b] = rec is None or self._same_size(rec, self.records[new[a]].footprint_rel)
+            ok[a, b] = rec is None or self._same_size(rec, np.ptp(self.records[new[a]].footprint_rel, axis=0))
         if not ok.any():
             return
         r, c = linear_sum_assignment(np.where(ok, m2, 1e9))
@@ -412,17 +417,16 @@ class CameraPipeline:
                 rec.dims = [*old.dims, *rec.dims]
             self.records[oid] = rec
             tracks[:] = [tr for tr in tracks if tr.id != oid]
-            for tr in tracks:
-                if tr.id == nid:
-                    tr.id = oid
+            _retag(tracks, nid, oid)
 
-    def _same_size(self, rec: VehicleRecord, fp: np.ndarray) -> bool:
-        """Whether a footprint (4,2) has the size track record ``rec`` has shown (`dims_tolerance`)."""
+    def _same_size(self, rec: VehicleRecord, size: np.ndarray) -> bool:
+        """Whether a footprint's size (2,) (extent along and across the road) is the one track record ``rec``
+        has shown (`dims_tolerance`)."""
         cfg = self.config
         if not rec.dims:
             return True
         med = np.median(np.asarray(rec.dims), axis=0)
-        gap = np.abs(np.ptp(fp, axis=0) - med)
+        gap = np.abs(size - med)
         return bool(np.all(gap <= np.maximum(cfg.dims_tolerance * med, cfg.dims_floor_m)))
 
     def _seen_where_estimated(

@@ -701,7 +701,7 @@ def test_vehicles_placed_worse_than_a_metre_raise_no_conflict():
     says more of the noise than of the drivers. The crossing and the near miss raise their conflicts with
     positions known to 0.1 m, none with 1.2 m."""
     cfg = DangerConfig()
-    assert cfg.conflict_max_pos_std_m < 1.2
+    assert cfg.contact_max_pos_std_m < 1.2
     for scene, seconds in ((crossing(1.0), 5.0), (near_miss, 6.0)):
         assert of(run(scene, seconds)[0], "conflict")
         assert not of(run(scene, seconds, sigma0_m=1.2)[0], "conflict")

@@ -466,8 +466,8 @@ class _RefEngine(EventEngine):
             # vehicles on other courses it mostly measures how far a constant velocity is extrapolated.
             following = pm.angle < cfg.rear_end_max_deg
             # (the rules since: touching pairs raise no conflict, left to the crash detector, nor do pairs
-            # whose positions are known worse than conflict_max_pos_std_m)
-            placed = np.sqrt(np.linalg.eigvalsh(batch.pred_cov[:, 0])[:, -1]) <= cfg.conflict_max_pos_std_m
+            # whose positions are known worse than contact_max_pos_std_m)
+            placed = np.sqrt(np.linalg.eigvalsh(batch.pred_cov[:, 0])[:, -1]) <= cfg.contact_max_pos_std_m
             apart = (pm.gap > cfg.contact_gap_m) & placed[:, None] & placed[None, :]
             hit = (
                 gate
