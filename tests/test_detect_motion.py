@@ -359,3 +359,61 @@ def test_smoothing_brings_an_outlines_extremes_back_to_the_object() -> None:
     # too short for the kernel, or no smoothing: the outline as it was
     tri = np.array([[0.0, 0.0], [4.0, 0.0], [0.0, 3.0]])
     assert np.array_equal(smooth_closed(tri, 1.0), tri) and np.array_equal(smooth_closed(pts, 0.0), pts)
+
+
+def _faint_scene(n_frames: int, seed: int):  # noqa: ANN202
+    """A flat grey road (100, sensor noise half a grey level) and two lanes of sunlit boxes, one at a time per
+    lane: lane A's have a bright top (170) over a lower body of 94 (about 0.94 of the road: MOG2 calls it
+    shadow, and it is within LIGHTING_TOLERANCE of the unchanged frame), lane B's a bright body with a
+    one-pixel rim of 94 (an anti-aliased edge).  Both cast a shadow of ratio 0.55 (the scene's band).
+    Yields (frame, t, truth boxes {lane: (x0, y0, x1, y1) or None})."""
+    rng = np.random.default_rng(seed)
+    w, h = 640, 360
+    lanes = {"A": 100, "B": 230}  # top row of the body
+    for k in range(n_frames):
+        t = k / FPS
+        img = np.full((h, w, 3), 100.0)
+        truth: dict[str, tuple[int, int, int, int] | None] = {"A": None, "B": None}
+        if t >= 3.0:  # after the warm-up: a box every 2.4 s per lane, 6 px a frame
+            x = int((t - 3.0) * FPS * 6) % (w + 300) - 150
+            x0, x1 = max(x, 0), min(x + 70, w)
+            if x1 - x0 >= 70:
+                for lane, y0 in lanes.items():
+                    img[y0 + 22 : y0 + 30, x0 + 8 : x1 + 8] = 55.0  # cast shadow, below and to the right
+                    if lane == "A":
+                        img[y0 : y0 + 14, x0:x1] = 170.0
+                        img[y0 + 14 : y0 + 22, x0:x1] = 94.0
+                        truth["A"] = (x0, y0, x1 - 1, y0 + 21)
+                    else:
+                        img[y0 - 1 : y0 + 23, x0 - 1 : x1 + 1] = 94.0
+                        img[y0 : y0 + 22, x0:x1] = 170.0
+                        truth["B"] = (x0, y0, x1 - 1, y0 + 21)
+        img += rng.normal(0.0, 0.5, img.shape)
+        yield np.clip(img, 0, 255).astype(np.uint8), t, truth
+
+
+def test_faint_lower_bodies_are_kept_and_one_pixel_rims_are_not() -> None:
+    """A grey lower body a few per cent darker than the road passes MOG2's shadow test and sits inside the
+    band the lighting rule gives a frame whose brightness changed; with the brightness unchanged it is a
+    body, kept where it is at least three pixels across: the box reaches the vehicle's bottom, while a
+    one-pixel rim of the same grey (a blurred edge) does not grow the box."""
+    det = MotionDetector()
+    err: dict[str, list[np.ndarray]] = {"A": [], "B": []}
+    for frame, t, truth in _faint_scene(int(14 * FPS), seed=3):
+        dets = det.detect(frame, t)
+        if t < 8.0 or det.shadows.band is None:
+            continue
+        for lane, tb in truth.items():
+            if tb is None:
+                continue
+            near = [d for d in dets if abs((d.box[1] + d.box[3]) / 2 - (tb[1] + tb[3]) / 2) < 20]
+            if len(near) == 1:
+                err[lane].append(near[0].box - np.array(tb, dtype=float))
+    assert det.shadows.band is not None and det.shadows.band.lo <= 0.55 < det.shadows.band.hi
+    a, b = np.array(err["A"]), np.array(err["B"])
+    assert len(a) > 20 and len(b) > 20
+    # Lane A: the box bottom is the lower body's, not the bright top's 8 px higher (MOG2's call alone left
+    # it 5.7 px short; a pixel or two go where the body meets its shadow, whose penumbra rule takes them).
+    assert abs(np.median(a[:, 3])) <= 3.0, np.median(a, axis=0)
+    # Lane B: the rim is not the vehicle (each side within a pixel and a half of the body).
+    assert np.abs(np.median(b, axis=0)).max() <= 1.5, np.median(b, axis=0)

@@ -50,7 +50,14 @@ def _reference_reclassify(fg: np.ndarray, small: np.ndarray, bg: np.ndarray, sha
     g_num = small[::step, ::step].sum(axis=2, dtype=np.float32) + 3.0
     g_den = bg[::step, ::step].sum(axis=2, dtype=np.float32) + 3.0
     overall = float(np.median(g_num / g_den))
-    body = ~shadow & (np.abs(ratio / overall - 1.0) > LIGHTING_TOLERANCE)
+    dev = np.abs(ratio / overall - 1.0)
+    body = ~shadow & (dev > LIGHTING_TOLERANCE)
+    if abs(overall - 1.0) <= LIGHTING_TOLERANCE / 2:
+        faint = ~shadow & ~body & (dev > LIGHTING_TOLERANCE / 2)
+        grid = np.zeros(fg.shape, np.uint8)
+        grid[ys[faint], xs[faint]] = 1
+        kept = cv2.morphologyEx(grid, cv2.MORPH_OPEN, np.ones((3, 3), np.uint8), borderValue=0)
+        body |= faint & kept[ys, xs].astype(bool)
     if not body.any():
         return
     grown = cv2.compare(fg, 255, cv2.CMP_EQ)

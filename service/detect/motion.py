@@ -3,7 +3,9 @@
 Per frame: shrink to `work_width` (640 px by default), run OpenCV's MOG2 (or KNN) with shadow detection,
 drop the shadow label (127) where it is the scene's cast shadow (`learn_shadows`: MOG2's per-pixel test
 also takes grey bodies darker than the asphalt for shadow; `service.detect.shadow_model` learns the
-scene's one shadow ratio and hands the other candidates touching a blob back to it), clean the mask
+scene's one shadow ratio and hands the other candidates touching a blob back to it, except those at the
+frame's own brightness change, which are lighting, or, in a frame whose brightness has not changed,
+specks and rims thinner than three pixels), clean the mask
 with an opening (noise) and a small closing (holes, windows), and take each external contour as one
 vehicle; ragged, hollow blobs (solidity under `min_solidity`: edge flicker of a shaking camera, foliage)
 are dropped.  Each outline is smoothed along its length (`smooth_px`) and scaled back to full resolution.
@@ -140,6 +142,19 @@ def _join_bodies(fg: np.ndarray, bx: np.ndarray, by: np.ndarray) -> None:
     has_fg[labels[grown == 255]] = True
     take = has_fg[labels[ly, lx]]
     crop[ly[take], lx[take]] = 255
+
+
+def _thick(xs: np.ndarray, ys: np.ndarray, sel: np.ndarray) -> np.ndarray:
+    """Which of the points (xs, ys) selected by ``sel`` lie in a region of selected points at least three
+    pixels across (a 3x3 opening keeps them; one-pixel rims and specks go)."""
+    # (A margin of one empty pixel: outside the grid OpenCV's erosion takes no pixel away.)
+    x0, y0 = int(xs[sel].min()) - 1, int(ys[sel].min()) - 1
+    grid = np.zeros((int(ys[sel].max()) - y0 + 2, int(xs[sel].max()) - x0 + 2), np.uint8)
+    grid[ys[sel] - y0, xs[sel] - x0] = 1
+    kept = cv2.morphologyEx(grid, cv2.MORPH_OPEN, np.ones((3, 3), np.uint8))
+    out = np.zeros(sel.shape, dtype=bool)
+    out[sel] = kept[ys[sel] - y0, xs[sel] - x0].astype(bool)
+    return out
 
 
 def _extent(d: Detection) -> float:
@@ -417,7 +432,16 @@ class MotionDetector:
         # connected to true foreground are taken in.
         step = max(1, int(math.sqrt(small.shape[0] * small.shape[1] / 2000)))
         overall = float(np.median(_channel_sum(small[::step, ::step]) / self._background_grid(bg, step)))
-        body = ~shadow & (np.abs(ratio / overall - 1.0) > LIGHTING_TOLERANCE)
+        dev = np.abs(ratio / overall - 1.0)
+        body = ~shadow & (dev > LIGHTING_TOLERANCE)
+        # In a frame whose brightness has not changed, nothing is lighting: a candidate only a few per cent
+        # darker than the road is a grey body's lower half (grey on grey asphalt), and cutting it off put
+        # the footprint metres away.  The camera's noise and a blurred edge's rim make such candidates too,
+        # as specks and one-pixel lines: only regions at least three pixels across are taken in.
+        if abs(overall - 1.0) <= LIGHTING_TOLERANCE / 2:
+            faint = ~shadow & ~body & (dev > LIGHTING_TOLERANCE / 2)
+            if faint.any():
+                body |= _thick(xs, ys, faint)
         if not body.any():
             return
         _join_bodies(fg, xs[body], ys[body])
