@@ -417,3 +417,45 @@ def test_faint_lower_bodies_are_kept_and_one_pixel_rims_are_not() -> None:
     assert abs(np.median(a[:, 3])) <= 3.0, np.median(a, axis=0)
     # Lane B: the rim is not the vehicle (each side within a pixel and a half of the body).
     assert np.abs(np.median(b, axis=0)).max() <= 1.5, np.median(b, axis=0)
+
+
+def _unlit_scene(road: float, noise: float, n_frames: int, seed: int):  # noqa: ANN202
+    """A flat road of grey ``road`` (sensor noise ``noise`` grey levels) with no sun (no cast shadows), and
+    boxes driving across one at a time: a top brighter than the road (1.8x: lights, a lit roof) over a lower
+    body darker than it (0.55-0.9x, shaded across its width, which MOG2 calls shadow).  Yields (frame, t,
+    truth box or None)."""
+    rng = np.random.default_rng(seed)
+    w, h = 640, 360
+    for k in range(n_frames):
+        t = k / FPS
+        img = np.full((h, w, 3), road)
+        truth = None
+        if t >= 3.0:
+            x = int((t - 3.0) * FPS * 6) % (w + 300) - 150
+            x0, x1 = max(x, 0), min(x + 70, w)
+            if x1 - x0 >= 70:
+                img[150:164, x0:x1] = 1.8 * road
+                img[164:180, x0:x1] = np.linspace(0.55, 0.9, 70)[None, :, None] * road
+                truth = (x0, 150, x1 - 1, 179)
+        img += rng.normal(0.0, noise, img.shape)
+        yield np.clip(img, 0, 255).astype(np.uint8), t, truth
+
+
+@pytest.mark.parametrize(("road", "noise", "dark"), [(25.0, 1.5, True), (110.0, 0.5, False)])
+def test_in_a_dark_scene_shadow_candidates_are_bodies(road: float, noise: float, dark: bool) -> None:
+    """Night: no sun, so no cast shadow; what MOG2 calls shadow is the vehicles' own faces, darker than the
+    lit road, and they stay in the blob.  By day with no learnt shadow band (overcast) MOG2's call stands.
+    (Night footage is noisy: at 25 grey levels the noise also keeps the ratios from falling into a few
+    quantisation levels, which the shadow model would take for a cast shadow's one ratio.)"""
+    det = MotionDetector()
+    bottoms = []
+    for frame, t, truth in _unlit_scene(road, noise, int(16 * FPS), seed=5):
+        dets = det.detect(frame, t)
+        if truth is not None and t >= 5.0 and len(dets) == 1:
+            bottoms.append(dets[0].box[3] - truth[3])
+    assert det.shadows.band is None and len(bottoms) > 20
+    err = float(np.median(bottoms))
+    if dark:
+        assert abs(err) <= 1.5, err  # the box reaches the lower body's bottom
+    else:
+        assert err < -10.0, err  # the lower body (16 px) is MOG2's shadow

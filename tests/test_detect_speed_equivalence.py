@@ -19,7 +19,7 @@ import numpy as np
 import pytest
 
 from service.detect.base import DetectorError
-from service.detect.motion import LIGHTING_TOLERANCE, MotionDetector, _median_u8
+from service.detect.motion import DARK_SCENE_LEVEL, LIGHTING_TOLERANCE, MotionDetector, _median_u8
 from service.detect.shadow_model import BINS, MAX_SHADOW_RATIO, ShadowBand, ShadowModel
 from service.detect.toyscene import render_toy_scene
 from service.video import in_thread
@@ -39,6 +39,15 @@ def _reference_reclassify(fg: np.ndarray, small: np.ndarray, bg: np.ndarray, sha
     shadows.update(ratio, t)
     band = shadows.band
     if band is None:
+        if float(np.median(bg[::4, ::4].astype(np.float64).mean(axis=2))) < DARK_SCENE_LEVEL:  # night: no sun
+            every = cv2.findNonZero(cv2.compare(fg, 127, cv2.CMP_EQ)).reshape(-1, 2)
+            grown = cv2.compare(fg, 255, cv2.CMP_EQ)
+            grown[every[:, 1], every[:, 0]] = 128
+            n, labels = cv2.connectedComponents(grown, connectivity=8)
+            has_fg = np.zeros(n, bool)
+            has_fg[labels[grown == 255]] = True
+            take = has_fg[labels[every[:, 1], every[:, 0]]]
+            fg[every[take, 1], every[take, 0]] = 255
         return
     shadow = shadows.is_shadow(ratio)
     if shadow.any():
@@ -143,13 +152,16 @@ def _with_band() -> ShadowModel:
     return m
 
 
-@pytest.mark.parametrize("banded", [True, False])
-def test_shadow_reclassification_matches_the_full_frame_form(banded: bool) -> None:
-    rng = np.random.default_rng(11 if banded else 12)
+@pytest.mark.parametrize(("banded", "night"), [(True, False), (False, False), (False, True)])
+def test_shadow_reclassification_matches_the_full_frame_form(banded: bool, night: bool) -> None:
+    rng = np.random.default_rng(11 if banded else 13 if night else 12)
     det = MotionDetector()
+    joined = 0
     for k in range(60):
         h, w = (int(rng.integers(20, 120)), int(rng.integers(20, 160))) if k % 3 else (90, 160)
         fg, small, bg = _random_state(rng, h, w)
+        if night:  # the same scene six times darker: no sun, so no cast shadow to keep out
+            bg, small = bg // 6, small // 6
         model = _with_band() if banded else ShadowModel(min_ratio=0.5, min_mass=10.0)
         ref_model = copy.deepcopy(model)
         det.shadows, det._bg, det._bg_age, det._bg_grid = model, bg, 1, None
@@ -158,8 +170,11 @@ def test_shadow_reclassification_matches_the_full_frame_form(banded: bool) -> No
         _reference_reclassify(want, small, bg, ref_model, 1.0)
         assert np.array_equal(got, want), f"case {k}: {int((got != want).sum())} pixels differ"
         assert np.array_equal(model.hist, ref_model.hist)
-        if banded:
+        if banded or night:
             assert (got == 255).sum() >= (fg == 255).sum()
+        joined += int((got == 255).sum() - (fg == 255).sum())
+    if night:
+        assert joined > 0  # the dark path ran: candidates touching a blob became foreground
 
 
 @pytest.mark.parametrize("n", [1, 2, 3, 4, 7, 20, 25, 26, 50])

@@ -5,7 +5,8 @@ drop the shadow label (127) where it is the scene's cast shadow (`learn_shadows`
 also takes grey bodies darker than the asphalt for shadow; `service.detect.shadow_model` learns the
 scene's one shadow ratio and hands the other candidates touching a blob back to it, except those at the
 frame's own brightness change, which are lighting, or, in a frame whose brightness has not changed,
-specks and rims thinner than three pixels), clean the mask
+specks and rims thinner than three pixels; in a dark scene, with no sun and so no cast shadow, all of
+them), clean the mask
 with an opening (noise) and a small closing (holes, windows), and take each external contour as one
 vehicle; ragged, hollow blobs (solidity under `min_solidity`: edge flicker of a shaking camera, foliage)
 are dropped.  Each outline is smoothed along its length (`smooth_px`) and scaled back to full resolution.
@@ -47,6 +48,10 @@ SizeToClass = Callable[[np.ndarray, float], str]
 SETTLE_ABSORB_S = 1.5  # absorption time (s) right after the seeding
 SHADOW_SAMPLES = 4000  # candidate pixels a frame that feed the shadow histogram while it shows no band
 LIGHTING_TOLERANCE = 0.06  # candidates within this of the whole frame's brightness ratio are lighting
+# A background whose median grey (0-255) is under this is a scene no sun lights (night): it has no cast
+# shadows.  Day scenes, overcast ones too, are several times brighter; a camera whose gain lifts its night
+# above this keeps MOG2's shadow call, as every scene without a learnt band did before.
+DARK_SCENE_LEVEL = 40.0
 
 
 def _shrink(frame: np.ndarray, ww: int, wh: int) -> np.ndarray:
@@ -256,6 +261,7 @@ class MotionDetector:
         self._bg: np.ndarray | None = None
         self._bg_age = 0
         self._bg_grid: tuple[np.ndarray, int, np.ndarray] | None = None
+        self._bg_dark: tuple[np.ndarray, bool] | None = None
         self.last_mask: np.ndarray | None = None  # the cleaned work-resolution mask, for debugging/annotation
 
     # -- per-frame -------------------------------------------------------------------------------------
@@ -394,13 +400,20 @@ class MotionDetector:
         self._bg_age += 1
         return self._bg
 
+    def _dark(self, bg: np.ndarray) -> bool:
+        """Whether the background image ``bg`` is a dark scene's (median grey under `DARK_SCENE_LEVEL`), kept
+        until the background image changes."""
+        if self._bg_dark is None or self._bg_dark[0] is not bg:
+            self._bg_dark = (bg, float(np.median(_channel_sum(bg[::4, ::4]))) / 3.0 - 1.0 < DARK_SCENE_LEVEL)
+        return self._bg_dark[1]
+
     def _reclassify_shadows(self, fg: np.ndarray, small: np.ndarray, t: float) -> None:
         """Shadow candidates (127) outside the scene's learnt cast-shadow band become foreground (in place)."""
         pts = cv2.findNonZero(cv2.compare(fg, 127, cv2.CMP_EQ))
         if pts is None:
             self.shadows.update(np.zeros(0), t)
             return
-        pts = pts.reshape(-1, 2)
+        every = pts = pts.reshape(-1, 2)
         if self.shadows.ready and self.shadows.band is None and len(pts) > SHADOW_SAMPLES:
             # No shadow band yet: the candidates only feed the histogram, and a sample of them does.
             pts = pts[:: len(pts) // SHADOW_SAMPLES]
@@ -415,7 +428,12 @@ class MotionDetector:
         self.shadows.update(ratio, t)
         band = self.shadows.band
         if band is None:
-            return  # no evidence of the scene's shadow ratio: MOG2's labels stand
+            # No evidence of the scene's shadow ratio: MOG2's labels stand, unless the scene is dark.  With
+            # no sun there is no cast shadow, and what MOG2 calls shadow is the vehicles' own faces, darker
+            # than the lit road (a night scene lost most of each body to it).
+            if self._dark(bg):
+                _join_bodies(fg, every[:, 0], every[:, 1])
+            return
         shadow = self.shadows.is_shadow(ratio)
         if shadow.any():
             # The penumbra (and the anti-aliased rim) lies between the shadow and the lit road: lighter than
