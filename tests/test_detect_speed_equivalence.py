@@ -41,13 +41,7 @@ def _reference_reclassify(fg: np.ndarray, small: np.ndarray, bg: np.ndarray, sha
     if band is None:
         if float(np.median(bg[::4, ::4].astype(np.float64).mean(axis=2))) < DARK_SCENE_LEVEL:  # night: no sun
             every = cv2.findNonZero(cv2.compare(fg, 127, cv2.CMP_EQ)).reshape(-1, 2)
-            grown = cv2.compare(fg, 255, cv2.CMP_EQ)
-            grown[every[:, 1], every[:, 0]] = 128
-            n, labels = cv2.connectedComponents(grown, connectivity=8)
-            has_fg = np.zeros(n, bool)
-            has_fg[labels[grown == 255]] = True
-            take = has_fg[labels[every[:, 1], every[:, 0]]]
-            fg[every[take, 1], every[take, 0]] = 255
+            _reference_join(fg, every[:, 0], every[:, 1])
         return
     shadow = shadows.is_shadow(ratio)
     if shadow.any():
@@ -67,15 +61,19 @@ def _reference_reclassify(fg: np.ndarray, small: np.ndarray, bg: np.ndarray, sha
         grid[ys[faint], xs[faint]] = 1
         kept = cv2.morphologyEx(grid, cv2.MORPH_OPEN, np.ones((3, 3), np.uint8), borderValue=0)
         body |= faint & kept[ys, xs].astype(bool)
-    if not body.any():
-        return
+    if body.any():
+        _reference_join(fg, xs[body], ys[body])
+
+
+def _reference_join(fg: np.ndarray, xs: np.ndarray, ys: np.ndarray) -> None:
+    """Candidates (xs, ys) 8-connected to foreground through each other become foreground (whole frame)."""
     grown = cv2.compare(fg, 255, cv2.CMP_EQ)
-    grown[ys[body], xs[body]] = 128
+    grown[ys, xs] = 128
     n, labels = cv2.connectedComponents(grown, connectivity=8)
     has_fg = np.zeros(n, bool)
     has_fg[labels[grown == 255]] = True
-    body &= has_fg[labels[ys, xs]]
-    fg[ys[body], xs[body]] = 255
+    take = has_fg[labels[ys, xs]]
+    fg[ys[take], xs[take]] = 255
 
 
 def _reference_band(m: ShadowModel) -> ShadowBand | None:
