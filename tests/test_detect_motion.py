@@ -374,7 +374,7 @@ def _faint_scene(n_frames: int, seed: int):  # noqa: ANN202
         t = k / FPS
         img = np.full((h, w, 3), 100.0)
         truth: dict[str, tuple[int, int, int, int] | None] = {"A": None, "B": None}
-        if t >= 3.0:  # after the warm-up: a box every 2.4 s per lane, 6 px a frame
+        if t >= 3.0:  # after the warm-up: a box every 6.3 s per lane, 6 px a frame
             x = int((t - 3.0) * FPS * 6) % (w + 300) - 150
             x0, x1 = max(x, 0), min(x + 70, w)
             if x1 - x0 >= 70:
