@@ -413,27 +413,21 @@ class EventEngine:
         self._remember(t, batch)
         pm = measures.pairs
 
+        may_conflict = None  # (N, N): pairs that may raise a conflict, by TTC / DRAC or by PET
         if n >= 2:
             # Pair tests on the dense (N, N) tables, pairs i < j taken in row order (as triu_indices
             # lists them): cheaper than gathering every pair's values first.
             fast = np.maximum(speed[:, None], speed[None, :]) >= cfg.min_conflict_speed_kmh / KMH
             gate = valid[:, None] & valid[None, :] & fast
+            # Touching footprints are a contact, the crash detector's business, not a near miss (SSAM's
+            # conflicts have TTC > 0): merged blobs' tracks touch for seconds with TTC 0.
+            may_conflict = gate & (pm.gap > cfg.contact_gap_m) & placed[:, None] & placed[None, :]
             # conflicts by TTC / DRAC (sustained)
             # DRAC is a car-following measure (the follower's braking to match the leader); between
             # vehicles on other courses it mostly measures how far a constant velocity is extrapolated.
             following = pm.angle < cfg.rear_end_max_deg
             # (NaN DRAC compares False, as zero does against the positive drac_mps2: no nan_to_num needed)
-            # Touching footprints are a contact, the crash detector's business, not a near miss (SSAM's
-            # conflicts have TTC > 0): merged blobs' tracks touch for seconds with TTC 0.
-            apart = pm.gap > cfg.contact_gap_m
-            hit = (
-                gate
-                & apart
-                & placed[:, None]
-                & placed[None, :]
-                & upper_triangle(n)
-                & ((pm.ttc <= cfg.ttc_s) | (following & (pm.drac >= cfg.drac_mps2)))
-            )
+            hit = may_conflict & upper_triangle(n) & ((pm.ttc <= cfg.ttc_s) | (following & (pm.drac >= cfg.drac_mps2)))
             for i, j in zip(*(k.tolist() for k in np.nonzero(hit)), strict=True):
                 if pm.angle[i, j] >= cfg.opposite_min_deg and not self._paths_meet(batch, i, j):
                     continue  # oncoming traffic passing in its own lane
@@ -459,10 +453,8 @@ class EventEngine:
             i, j = index.get(ev.first), index.get(ev.second)
             if i is None or j is None or ev.pet_s > cfg.pet_s or ev.angle_deg < cfg.rear_end_max_deg:
                 continue
-            if not (valid[i] and valid[j] and max(speed[i], speed[j]) >= cfg.min_conflict_speed_kmh / KMH):
-                continue
-            if pm.gap[i, j] <= cfg.contact_gap_m or not (placed[i] and placed[j]):
-                continue  # (touching: a contact; or placed too loosely: as above)
+            if may_conflict is None or not may_conflict[i, j]:
+                continue  # (too young, too slow, touching or placed too loosely: as above)
             key = ("conflict", *sorted((ev.first, ev.second)))
             m = self._pair_dict(batch, pm, i, j)
             m["pet_s"] = ev.pet_s

@@ -399,9 +399,10 @@ class CameraPipeline:
         S = cov[None, :, :, :] + R[:, None, :, :]
         m2 = np.einsum("nla,nlab,nlb->nl", d, np.linalg.inv(S), d)
         ok = (m2 <= cfg.relink_chi2) & (np.hypot(d[..., 0], d[..., 1]) <= cfg.switch_min_jump_m)
+        size = [np.ptp(self.records[i].footprint_rel, axis=0) for i in new]  # (extent along, across the road)
         for a, b in zip(*np.nonzero(ok), strict=True):  # (a size that is not the lost vehicle's: another)
             rec = self.records.get(int(lost[b]))
-            ok[a, b] = rec is None or self._same_size(rec, np.ptp(self.records[new[a]].footprint_rel, axis=0))
+            ok[a, b] = rec is None or self._same_size(rec, size[a])
         if not ok.any():
             return
         r, c = linear_sum_assignment(np.where(ok, m2, 1e9))
