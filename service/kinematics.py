@@ -604,6 +604,21 @@ class RoadKinematics:
         self._last_ids = ids_a
         return self._state(slots, ids_a)
 
+    def advance(self, t: float) -> None:
+        """Move the clock on to ``t`` s without fixes: a frame in which no vehicle was measured.
+
+        States' predictions (`predict`, `frame_motion`: horizons count from the clock) are then of time
+        ``t``, each vehicle's from its last fix, as after an `update` at ``t``; vehicles unseen for longer
+        than ``max_idle_s`` are forgotten, as there.  A time before the clock is refused.
+        """
+        t = float(t)
+        if not math.isfinite(t):
+            raise ValueError(f"RoadKinematics.advance: time must be a finite number of seconds, got {t}")
+        if self._t_now is not None and t < self._t_now:
+            raise ValueError(f"RoadKinematics.advance: time t={t} is before the clock's {self._t_now}")
+        self._t_now = t
+        self._expire(t)
+
     def state(self, ids: np.ndarray | Sequence[int] | None = None) -> KinematicState:
         """Current states (as of each vehicle's last observation) of ``ids`` (default: last updated)."""
         ids_a = self._last_ids if ids is None else self._check_ids(ids)

@@ -59,6 +59,11 @@ class PipelineConfig:
     # ... but never for long: blobs that stay merged (two cars stopped together after a crash)
     # are measured again rather than left coasting on an old velocity.
     dims_max_rejects: int = 4
+    # A box of another size that still holds the vehicle's predicted footprint (within `dims_floor_m`)
+    # is mostly the vehicle merged with another: where the vehicle is inside it, the blob does not say,
+    # so the track coasts on its course for up to this long.  A wreck, stopped, leaves its course at
+    # once, and is measured again after `dims_max_rejects` as before.
+    merged_hold_s: float = 2.0
     # Touching vehicles in one blob told apart by their tracks' predictions (merge_split.py).
     merge: MergeConfig = field(default_factory=MergeConfig)
     # A fix this far from the track's kinematic prediction, in metres and in standard deviations
@@ -112,6 +117,7 @@ class VehicleRecord:
     measured: bool = False  # measured this frame
     dims: list[tuple[float, float]] = field(default_factory=list)  # recent (length, width), metres
     size_rejects: int = 0  # boxes in a row refused for their size
+    rejects_since: float = 0.0  # time of the first of them
     # Fixes in a row far beyond the kinematic prediction (`switch_*`), held back from the kinematics
     # until they make a new vehicle or turn out to be outliers: (t, centre, noise).
     far_fixes: list[tuple[float, np.ndarray, np.ndarray]] = field(default_factory=list)
@@ -152,7 +158,7 @@ class CameraPipeline:
         self.horizons = np.asarray(self.config.horizons, dtype=np.float64)
         self._reported = [int(np.argmin(np.abs(self.horizons - h))) for h in REPORTED_HORIZONS]
         self._frame_size: tuple[int, int] | None = None
-        self._kin_t: float | None = None  # time of the last kinematics update
+        self._kin_t: float | None = None  # the kinematics' clock: time of the last update or advance
         # The known vehicles' centres predicted to this frame's time, by id: (index, mean, cov).
         self._now: tuple[dict[int, int], np.ndarray, np.ndarray] | None = None
 
@@ -175,7 +181,7 @@ class CameraPipeline:
         lap("detect")
         tracks = self.tracker.update(dets, t)
         lap("track")
-        measured = self._measure(tracks, dets, fully_visible, set(parts))
+        measured = self._measure(tracks, dets, fully_visible, set(parts), t)
         measured.update(self._measure_parts(tracks, parts))
         lap("box3d")
         batch = self._kinematics(tracks, measured, t)
@@ -276,7 +282,7 @@ class CameraPipeline:
         return out
 
     def _measure(
-        self, tracks: list[Track], dets: list, fully_visible: np.ndarray, parts: set[int]
+        self, tracks: list[Track], dets: list, fully_visible: np.ndarray, parts: set[int], t: float
     ) -> dict[int, tuple[np.ndarray, np.ndarray]]:
         """3D boxes of the tracks matched this frame to a fully visible detection -> road centres.
 
@@ -317,7 +323,7 @@ class CameraPipeline:
             rec = self.records.get(tr.id)
             if rec is None:
                 rec = self.records[tr.id] = VehicleRecord(footprint_rel=fp - centre)
-            if not self._plausible_size(rec, fp):
+            if not self._plausible_size(tr.id, rec, fp, t):
                 continue
             rec.footprint_rel = fp - centre
             rec.box3d = b
@@ -325,12 +331,17 @@ class CameraPipeline:
             out[tr.id] = (centre, sd)
         return out
 
-    def _plausible_size(self, rec: VehicleRecord, fp: np.ndarray) -> bool:
-        """Whether footprint `fp` has the size this track has shown so far (and remember it)."""
+    def _plausible_size(self, tid: int, rec: VehicleRecord, fp: np.ndarray, t: float) -> bool:
+        """Whether footprint `fp` has the size track ``tid`` has shown so far (and remember it)."""
         cfg = self.config
         size = np.ptp(fp, axis=0)  # road-aligned box: extent along and across the road
         ok = len(rec.dims) < cfg.dims_history or self._same_size(rec, size)
-        if not ok and rec.size_rejects < cfg.dims_max_rejects:
+        if not ok and rec.size_rejects == 0:
+            rec.rejects_since = t
+        if not ok and (
+            rec.size_rejects < cfg.dims_max_rejects
+            or (t - rec.rejects_since <= cfg.merged_hold_s and self._holds_course(tid, rec, fp, t))
+        ):
             rec.size_rejects += 1
             return False
         if not ok:
@@ -338,6 +349,16 @@ class CameraPipeline:
         rec.size_rejects = 0
         rec.dims = [*rec.dims[-(4 * cfg.dims_history - 1) :], (float(size[0]), float(size[1]))]
         return True
+
+    def _holds_course(self, tid: int, rec: VehicleRecord, fp: np.ndarray, t: float) -> bool:
+        """Whether footprint `fp` contains track ``tid``'s footprint where the track's course puts it now
+        (to `dims_floor_m`): a box of another size that still holds the vehicle (`merged_hold_s`)."""
+        if self._kin_t is None or t <= self._kin_t or tid not in self.kinematics.ids:
+            return False
+        mean, _ = self._predicted_now(np.array([tid], dtype=np.int64), t)
+        pred = mean[0] + rec.footprint_rel
+        m = self.config.dims_floor_m
+        return bool(np.all(pred.min(axis=0) >= fp.min(axis=0) - m) and np.all(pred.max(axis=0) <= fp.max(axis=0) + m))
 
     def _kinematics(
         self, tracks: list[Track], measured: dict[int, tuple[np.ndarray, np.ndarray]], t: float
@@ -361,6 +382,11 @@ class CameraPipeline:
             ids = np.fromiter(measured, dtype=np.int64, count=len(measured))
             xy = np.stack([measured[i][0] for i in ids.tolist()])
             self._update_kinematics(ids, t, xy, [measured[i][1] for i in ids.tolist()])
+            self._kin_t = t
+        elif self._kin_t is not None and t > self._kin_t:
+            # No fix this frame: the vehicles that coast are still reported where they are now, not
+            # where the last fix of any vehicle left the clock.
+            self.kinematics.advance(t)
             self._kin_t = t
         known = set(self.kinematics.ids.tolist())
         report = np.array([tr.id for tr in tracks if tr.id in known and tr.id in self.records], dtype=np.int64)

@@ -251,6 +251,29 @@ def test_forget_and_idle_expiry() -> None:
     assert kin.ids.tolist() == [3]
 
 
+@pytest.mark.parametrize("model", MODELS)
+def test_advance_moves_the_clock_without_fixes(model: str) -> None:
+    # A frame in which no vehicle is measured: each vehicle is predicted from its last fix to the new time,
+    # exactly as an update of another vehicle at that time would leave it.
+    cfg = KinematicsConfig(model=model, max_idle_s=1.0)
+    a, b = RoadKinematics(cfg), RoadKinematics(cfg)
+    for kin in (a, b):
+        for k in range(5):
+            kin.update([1, 2], k * 0.04, [[20.0 * k * 0.04, 0.0], [5.0 - 10.0 * k * 0.04, 3.5]])
+    a.advance(0.4)
+    b.update([9], 0.4, [[80.0, 0.0]])  # another vehicle moves b's clock on
+    (ma, ca), (mb, cb) = a.predict([0.0, 0.5], [1, 2]), b.predict([0.0, 0.5], [1, 2])
+    np.testing.assert_allclose(ma, mb)
+    np.testing.assert_allclose(ca, cb)
+    assert ma[0, 0, 0] == pytest.approx(8.0, abs=0.05)  # 20 m/s x 0.4 s, where it stands now
+    with pytest.raises(ValueError, match="before the clock"):
+        a.advance(0.3)
+    with pytest.raises(ValueError, match="finite"):
+        a.advance(float("nan"))
+    a.advance(1.5)  # idle for over max_idle_s: forgotten
+    assert a.ids.tolist() == []
+
+
 def test_gross_outlier_is_down_weighted() -> None:
     t = np.arange(50) * 0.04
     pos = np.stack([20 * t, np.zeros_like(t)], -1)

@@ -83,7 +83,9 @@ def test_a_vehicle_lost_by_the_image_tracker_keeps_its_id_and_course() -> None:
     back = max(GAP) + 1
     first = next(k for k in range(back, len(states)) if car in states[k])
     assert first <= back + 3  # (the new image track's confirmation hits)
-    assert max(abs(s[car][1] - 108.0) for s in states[first:]) < 2.0
+    # (Until 120 m: beyond, its fixes say too little to be used, and its course soon coasts out of range.)
+    near = int((120.0 - 30.0) / 30.0 * FPS)
+    assert max(abs(s[car][1] - 108.0) for s in states[first:near]) < 2.0
 
 
 def test_a_vehicle_elsewhere_or_of_another_size_is_not_the_lost_one() -> None:
