@@ -78,6 +78,10 @@ class PipelineConfig:
     switch_sigmas: float = 5.0
     switch_fixes: int = 2
     switch_hold_s: float = 0.5
+    # After a coast this long the prediction's spread covers lanes and metres (a young or far track's
+    # velocity, run on for a second), so the sigmas say nothing: a fix beyond `switch_min_jump_m` is then
+    # another vehicle, whatever its Mahalanobis distance (the relink's test, `relink_gap_s`). 0 disables.
+    switch_stale_s: float = 1.0
     # A track starting where a lost vehicle was due (the tracker lost it: its image box drifted while
     # it was missed for a few frames, or hidden in another's blob) is that vehicle: its first fix
     # within `relink_chi2` (squared Mahalanobis, 2 dof: 99 %) of the lost vehicle's predicted
@@ -529,7 +533,8 @@ class CameraPipeline:
         R = _noise_cov([measured[i][1] for i in ids.tolist()])
         d = xy - mean
         m2 = np.einsum("ni,nij,nj->n", d, np.linalg.inv(cov + R), d)
-        far = (np.hypot(d[:, 0], d[:, 1]) > cfg.switch_min_jump_m) & (m2 > cfg.switch_sigmas**2)
+        stale = t - self.kinematics.state(ids).t > cfg.switch_stale_s if cfg.switch_stale_s > 0 else False
+        far = (np.hypot(d[:, 0], d[:, 1]) > cfg.switch_min_jump_m) & ((m2 > cfg.switch_sigmas**2) | stale)
         out = {}
         for i, f in zip(ids.tolist(), far.tolist(), strict=True):
             rec = self.records[i]

@@ -128,3 +128,47 @@ def test_a_far_fix_held_too_long_starts_no_course() -> None:
         raise AssertionError("no new vehicle")
 
     assert first_new_id(PipelineConfig()) == first_new_id(PipelineConfig(switch_hold_s=10.0)) + 1
+
+
+class _StaleCamera:
+    """Car A, seen for 8 frames going away at 20 m/s, then the detector is blind for 26 frames (1.04 s); the
+    image track, coasting, then meets car B, 12 m short of where A is due and coming the other way."""
+
+    SEEN, GAP = 8, 26
+
+    def __init__(self, cal) -> None:
+        self.cal = cal
+
+    def detect(self, frame: np.ndarray, t: float) -> list[Detection]:
+        import cv2
+
+        k = int(round(t * FPS))
+        if self.SEEN <= k < self.SEEN + self.GAP:
+            return []
+        t_b = (self.SEEN + self.GAP) / FPS
+        centre = np.array([60.0 + 20.0 * t, 0.0]) if k < self.SEEN else np.array([48.0 + 40.0 * t_b - 20.0 * t, 0.0])
+        pts = _outline(self.cal, centre)
+        hull = cv2.convexHull(pts.astype(np.float32)).reshape(-1, 2).astype(np.float64)
+        return [Detection(box=np.concatenate([pts.min(axis=0), pts.max(axis=0)]), score=0.9, cls="car", contour=hull)]
+
+
+def test_after_a_long_coast_a_far_fix_is_another_vehicle_whatever_the_spread() -> None:
+    """A young track's course, run on for a second unseen, is spread over metres: B's fixes lie within its
+    5 sigmas, so without `switch_stale_s` A's id goes on with B and its speed swings through zero."""
+    cal = SynthCamera(width=1280, height=720, height_m=8.0, pitch_deg=20.0, yaw_deg=-8.0, fov_deg=60.0).calibration()
+    frame = np.zeros((720, 1280, 3), np.uint8)
+
+    def run(cfg: PipelineConfig) -> list[dict[int, float]]:
+        pipe = CameraPipeline(cal, _StaleCamera(cal), cfg)
+        n = _StaleCamera.SEEN + _StaleCamera.GAP + 30
+        return [{v.id: v.speed_kmh for v in pipe.process(frame, k / FPS, k).state.vehicles} for k in range(n)]
+
+    back = _StaleCamera.SEEN + _StaleCamera.GAP
+    plain = run(PipelineConfig(switch_stale_s=0.0))
+    (a_id,) = plain[_StaleCamera.SEEN - 1]
+    assert all(set(s) == {a_id} for s in plain[back:])
+    assert min(s[a_id] for s in plain[back:]) < 20.0  # (B drives at 72 km/h)
+    states = run(PipelineConfig())
+    assert all(a_id not in s for s in states[back + 2 :])
+    (b_id,) = states[-1]
+    assert max(abs(s[b_id] - 72.0) for s in states[back + 2 :] if b_id in s) < 2.0
