@@ -454,11 +454,16 @@ class CameraPipeline:
         """Whether a footprint's size (2,) (extent along and across the road) is the one track record ``rec``
         has shown (`dims_tolerance`)."""
         cfg = self.config
-        if not rec.dims:
+        n = len(rec.dims)
+        if not n:
             return True
-        med = np.median(np.asarray(rec.dims), axis=0)
-        gap = np.abs(size - med)
-        return bool(np.all(gap <= np.maximum(cfg.dims_tolerance * med, cfg.dims_floor_m)))
+        # (Every fix of every track asks: plain Python on its <= 20 sizes is ten times np.median's speed.)
+        for axis in (0, 1):
+            v = sorted(d[axis] for d in rec.dims)
+            med = (v[n // 2] + v[(n - 1) // 2]) / 2  # np.median's: the middle two's mean for an even count
+            if not abs(float(size[axis]) - med) <= max(cfg.dims_tolerance * med, cfg.dims_floor_m):
+                return False
+        return True
 
     def _seen_where_estimated(
         self, batch: VehicleBatch, tracks: list[Track], measured: dict[int, tuple[np.ndarray, np.ndarray]]
