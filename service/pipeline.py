@@ -64,6 +64,9 @@ class PipelineConfig:
     # so the track coasts on its course for up to this long.  A wreck, stopped, leaves its course at
     # once, and is measured again after `dims_max_rejects` as before.
     merged_hold_s: float = 2.0
+    # No road vehicle is longer (the EU's longest combinations, 25.25 m): a footprint beyond is a blob of
+    # several, tracked on until it splits but not reported as one vehicle (nor raising events).
+    max_vehicle_length_m: float = 25.25
     # Touching vehicles in one blob told apart by their tracks' predictions (merge_split.py).
     merge: MergeConfig = field(default_factory=MergeConfig)
     # A fix this far from the track's kinematic prediction, in metres and in standard deviations
@@ -393,7 +396,17 @@ class CameraPipeline:
             self.kinematics.advance(t)
             self._kin_t = t
         known = set(self.kinematics.ids.tolist())
-        report = np.array([tr.id for tr in tracks if tr.id in known and tr.id in self.records], dtype=np.int64)
+        longest = self.config.max_vehicle_length_m
+        report = np.array(
+            [
+                tr.id
+                for tr in tracks
+                if tr.id in known
+                and tr.id in self.records
+                and np.ptp(self.records[tr.id].footprint_rel[:, 0]) <= longest
+            ],
+            dtype=np.int64,
+        )
         cls_of = {tr.id: tr.cls for tr in tracks}
         rel = np.stack([self.records[i].footprint_rel for i in report.tolist()]) if report.size else np.zeros((0, 4, 2))
         classes = [cls_of[i] for i in report.tolist()]

@@ -107,3 +107,25 @@ def test_the_hold_lasts_merged_hold_s_and_no_longer() -> None:
     held_until = merge.start + int(2.0 * FPS)
     assert max(length[: held_until - 10]) < 5.0
     assert min(length[held_until - 10 + 3 :]) > 8.0
+
+
+def test_a_blob_longer_than_any_vehicle_is_not_reported_as_one() -> None:
+    # A car and a second one 25 m behind it in one blob (a queue seen from afar) make a 30 m footprint:
+    # no road vehicle is that long (PipelineConfig.max_vehicle_length_m), so nothing is reported for it,
+    # until the blob is the car alone again; with the limit lifted the 30 m "vehicle" is reported.
+    car, queue = _Car(x0=45.0, y=0.0, speed=20.0), _Car(x0=20.0, y=0.0, speed=20.0)
+    cal = SynthCamera(width=1280, height=720, height_m=8.0, pitch_deg=20.0, yaw_deg=-8.0, fov_deg=60.0).calibration()
+    frame = np.zeros((720, 1280, 3), np.uint8)
+
+    def lengths(config: PipelineConfig) -> list[list[float]]:
+        pipe = CameraPipeline(cal, _Camera(cal, car, queue, range(0, 40)), config)
+        return [
+            [float(np.ptp(np.asarray(v.footprint_m)[:, 0])) for v in pipe.process(frame, k / FPS, k).state.vehicles]
+            for k in range(80)
+        ]
+
+    lifted = lengths(PipelineConfig(max_vehicle_length_m=1e9))
+    assert all(len(ls) == 1 and ls[0] > 25.25 for ls in lifted[10:40])
+    states = lengths(PipelineConfig())
+    assert all(ls == [] for ls in states[:40])
+    assert all(len(ls) == 1 and ls[0] < 5.0 for ls in states[50:])
