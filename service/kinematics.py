@@ -536,6 +536,19 @@ class RoadKinematics:
         return np.array(sorted(self._slot), dtype=np.int64)
 
     @property
+    def clock(self) -> float | None:
+        """Time (s) of the latest `update` or `advance`, the time states are predicted to; None before any."""
+        return self._t_now
+
+    def __contains__(self, vid: object) -> bool:
+        """Whether vehicle ``vid`` is known (cheaper than a search of `ids`)."""
+        return isinstance(vid, (int, np.integer)) and int(vid) in self._slot
+
+    def last_seen(self, ids: np.ndarray | Sequence[int]) -> np.ndarray:
+        """Times (N,) of the last fix of each of the known vehicles ``ids``."""
+        return self._t[self._lookup(self._check_ids(ids))].copy()
+
+    @property
     def last_ids(self) -> np.ndarray:
         """Ids passed to the most recent ``update``."""
         return self._last_ids.copy()

@@ -165,7 +165,6 @@ class CameraPipeline:
         self.horizons = np.asarray(self.config.horizons, dtype=np.float64)
         self._reported = [int(np.argmin(np.abs(self.horizons - h))) for h in REPORTED_HORIZONS]
         self._frame_size: tuple[int, int] | None = None
-        self._kin_t: float | None = None  # the kinematics' clock: time of the last update or advance
         # The known vehicles' centres predicted to this frame's time, by id: (index, mean, cov).
         self._now: tuple[dict[int, int], np.ndarray, np.ndarray] | None = None
 
@@ -214,13 +213,12 @@ class CameraPipeline:
         for a merged blob left whole: measured by no one).
         """
         cfg = self.config
-        if not cfg.merge.enabled or not dets or self._kin_t is None:
+        if not cfg.merge.enabled or not dets or self.kinematics.clock is None:
             return dets, fully_visible, {}
-        known = set(self.kinematics.ids.tolist())
         ids = [
             i
             for i, rec in self.records.items()
-            if i in known and rec.box3d is not None and len(rec.dims) >= cfg.dims_history
+            if i in self.kinematics and rec.box3d is not None and len(rec.dims) >= cfg.dims_history
         ]
         if len(ids) < 2:
             return dets, fully_visible, {}
@@ -360,7 +358,8 @@ class CameraPipeline:
     def _holds_course(self, tid: int, rec: VehicleRecord, fp: np.ndarray, t: float) -> bool:
         """Whether footprint `fp` contains track ``tid``'s footprint where the track's course puts it now
         (to `dims_floor_m`): a box of another size that still holds the vehicle (`merged_hold_s`)."""
-        if self._kin_t is None or t <= self._kin_t or tid not in self.kinematics.ids:
+        clock = self.kinematics.clock
+        if clock is None or t <= clock or tid not in self.kinematics:
             return False
         mean, _ = self._predicted_now(np.array([tid], dtype=np.int64), t)
         pred = mean[0] + rec.footprint_rel
@@ -389,26 +388,17 @@ class CameraPipeline:
             ids = np.fromiter(measured, dtype=np.int64, count=len(measured))
             xy = np.stack([measured[i][0] for i in ids.tolist()])
             self._update_kinematics(ids, t, xy, [measured[i][1] for i in ids.tolist()])
-            self._kin_t = t
-        elif self._kin_t is not None and t > self._kin_t:
+        elif self.kinematics.clock is not None and t > self.kinematics.clock:
             # No fix this frame: the vehicles that coast are still reported where they are now, not
             # where the last fix of any vehicle left the clock.
             self.kinematics.advance(t)
-            self._kin_t = t
-        known = set(self.kinematics.ids.tolist())
-        longest = self.config.max_vehicle_length_m
-        report = np.array(
-            [
-                tr.id
-                for tr in tracks
-                if tr.id in known
-                and tr.id in self.records
-                and np.ptp(self.records[tr.id].footprint_rel[:, 0]) <= longest
-            ],
-            dtype=np.int64,
-        )
-        cls_of = {tr.id: tr.cls for tr in tracks}
+        kin = self.kinematics
+        report = np.array([tr.id for tr in tracks if tr.id in kin and tr.id in self.records], dtype=np.int64)
         rel = np.stack([self.records[i].footprint_rel for i in report.tolist()]) if report.size else np.zeros((0, 4, 2))
+        whole = np.ptp(rel[:, :, 0], axis=1) <= self.config.max_vehicle_length_m  # (longer: a blob of several)
+        if not whole.all():
+            report, rel = report[whole], rel[whole]
+        cls_of = {tr.id: tr.cls for tr in tracks}
         classes = [cls_of[i] for i in report.tolist()]
         batch = batch_from_state(
             self.kinematics, report, rel, classes, self.horizons, min_obs=self.config.min_report_obs
@@ -419,7 +409,8 @@ class CameraPipeline:
         """New tracks that continue a lost vehicle's course take its id (`relink_*`): in the tracker,
         the records, ``measured`` and ``tracks`` (whose lost entry, if it was coasting there, goes)."""
         cfg = self.config
-        if cfg.relink_gap_s <= 0 or self._kin_t is None or t <= self._kin_t:
+        clock = self.kinematics.clock
+        if cfg.relink_gap_s <= 0 or clock is None or t <= clock:
             return
         known = self.kinematics.ids
         known_set = set(known.tolist())
@@ -517,7 +508,7 @@ class CameraPipeline:
         blob splitting and the id-switch test (the kinematics do not change in between)."""
         if self._now is None:
             known = self.kinematics.ids
-            mean, cov = self.kinematics.predict([max(t - self._kin_t, 0.0)], known)
+            mean, cov = self.kinematics.predict([max(t - self.kinematics.clock, 0.0)], known)
             self._now = ({i: k for k, i in enumerate(known.tolist())}, mean[:, 0], cov[:, 0])
         index, mean, cov = self._now
         rows = np.array([index[i] for i in ids.tolist()], dtype=np.int64)
@@ -540,10 +531,10 @@ class CameraPipeline:
         held fixes (outliers), and so does a hold older than `switch_hold_s`.
         """
         cfg = self.config
-        if cfg.switch_min_jump_m <= 0 or self._kin_t is None or t <= self._kin_t:
+        clock = self.kinematics.clock
+        if cfg.switch_min_jump_m <= 0 or clock is None or t <= clock:
             return {}
-        known = set(self.kinematics.ids.tolist())
-        ids = np.array([i for i in measured if i in known], dtype=np.int64)
+        ids = np.array([i for i in measured if i in self.kinematics], dtype=np.int64)
         if ids.size == 0:
             return {}
         mean, cov = self._predicted_now(ids, t)
@@ -551,7 +542,7 @@ class CameraPipeline:
         R = _noise_cov([measured[i][1] for i in ids.tolist()])
         d = xy - mean
         m2 = np.einsum("ni,nij,nj->n", d, np.linalg.inv(cov + R), d)
-        stale = t - self.kinematics.state(ids).t > cfg.switch_stale_s if cfg.switch_stale_s > 0 else False
+        stale = t - self.kinematics.last_seen(ids) > cfg.switch_stale_s if cfg.switch_stale_s > 0 else False
         far = (np.hypot(d[:, 0], d[:, 1]) > cfg.switch_min_jump_m) & ((m2 > cfg.switch_sigmas**2) | stale)
         out = {}
         for i, f in zip(ids.tolist(), far.tolist(), strict=True):

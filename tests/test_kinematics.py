@@ -260,8 +260,12 @@ def test_advance_moves_the_clock_without_fixes(model: str) -> None:
     for kin in (a, b):
         for k in range(5):
             kin.update([1, 2], k * 0.04, [[20.0 * k * 0.04, 0.0], [5.0 - 10.0 * k * 0.04, 3.5]])
+    assert a.clock == pytest.approx(0.16) and 1 in a and 9 not in a and "1" not in a
+    np.testing.assert_allclose(a.last_seen([2, 1]), [0.16, 0.16])
     a.advance(0.4)
     b.update([9], 0.4, [[80.0, 0.0]])  # another vehicle moves b's clock on
+    assert a.clock == b.clock == 0.4
+    np.testing.assert_allclose(a.last_seen([1]), [0.16])  # (no fix: the clock moved, the vehicle's fix did not)
     (ma, ca), (mb, cb) = a.predict([0.0, 0.5], [1, 2]), b.predict([0.0, 0.5], [1, 2])
     np.testing.assert_allclose(ma, mb)
     np.testing.assert_allclose(ca, cb)

@@ -11,6 +11,7 @@ import numpy as np
 from service.geometry import road_to_image
 from service.pipeline import CameraPipeline, PipelineConfig
 from service.synth.camera import SynthCamera
+from service.synth.vehicles import boxes3d, footprints
 from service.types import Detection
 
 FPS = 25.0
@@ -31,9 +32,8 @@ class _Car:
         return self.x0 + self.speed * (t if self.stop_t is None else min(t, self.stop_t))
 
     def corners(self, cal, t: float) -> np.ndarray:
-        half_l, half_w = self.length / 2, self.width / 2
-        off = np.array(np.meshgrid([-half_l, half_l], [-half_w, half_w], [0.0, 1.5], indexing="ij"))
-        return road_to_image(cal, np.array([self.x(t), self.y, 0.0])[None, :] + off.reshape(3, -1).T)
+        fp = footprints(np.array([self.x(t)]), np.array([self.y]), np.zeros(1), self.length, self.width)
+        return road_to_image(cal, boxes3d(fp, np.array([1.5]))[0])
 
 
 class _Camera:
