@@ -9,7 +9,10 @@ specks and rims thinner than three pixels; in a dark scene, with no sun and so n
 them), clean the mask
 with an opening (noise) and a small closing (holes, windows), and take each external contour as one
 vehicle; ragged, hollow blobs (solidity under `min_solidity`: edge flicker of a shaking camera, foliage)
-are dropped.  Each outline is smoothed along its length (`smooth_px`) and scaled back to full resolution.
+are dropped, unless an opening cuts them into compact parts (vehicles joined by thin strips of shadow or
+noise, `compact_parts`).  Those parts are reported with the low score `part_score`: the tracker's second
+pass lets them carry a track on, but no track starts from one.  Each outline is smoothed along its length
+(`smooth_px`) and scaled back to full resolution.
 The smoothing matters to the 3D box: its tangents touch an outline's most extreme points, and on a raw
 pixel outline those are the outermost of its staircase and noise.  Against the hull of the true box corners
 in two synthetic-world scenes, for vehicles under 40 px tall at 1080p, the raw outlines' top lies 1.1-1.2 px
@@ -162,6 +165,53 @@ def _thick(xs: np.ndarray, ys: np.ndarray, sel: np.ndarray) -> np.ndarray:
     return out
 
 
+def _solid_enough(contour: np.ndarray, area: float, min_solidity: float, min_extent: float) -> bool:
+    """The detector's shape test on a work-resolution contour (K, 1, 2) of ``area`` pixels."""
+    hull = float(cv2.contourArea(cv2.convexHull(contour)))
+    x, y, w, h = cv2.boundingRect(contour)
+    return hull > 0 and area / hull >= min_solidity and area / (w * h) >= min_extent
+
+
+def compact_parts(
+    blob: np.ndarray,
+    min_solidity: float,
+    min_extent: float,
+    min_area: float,
+    max_radius_frac: float = 0.6,
+) -> list[np.ndarray]:
+    """Outlines (K, 1, 2) of the compact parts of a ragged blob (a uint8 mask, 255 inside, holding one
+    8-connected blob), or [] when none is found.
+
+    Vehicles joined by thin strips (a trail of shadow or compression noise along a lane, a tow bar) make
+    one blob of low solidity, which the detector would drop with all its vehicles.  An opening by a disc
+    of radius r removes every strip narrower than 2r and leaves bodies wider than that, corners rounded
+    off; each remaining piece grown back by r/2 inside the blob gets its corners again (a square's corner
+    lies 0.41 r from the opened shape) but only r/2 of any strip.  The radius is the smallest, from 2 px
+    up to ``max_radius_frac`` of the blob's inscribed radius, at which every piece passes the detector's
+    own shape tests: the least change that makes the blob look like vehicles.
+    """
+    dist = cv2.distanceTransform(blob, cv2.DIST_L2, 5)
+    r_max = max_radius_frac * float(dist.max())
+    for r in range(2, int(r_max) + 1):
+        disc = cv2.getStructuringElement(cv2.MORPH_ELLIPSE, (2 * r + 1, 2 * r + 1))
+        opened = cv2.morphologyEx(blob, cv2.MORPH_OPEN, disc)
+        n, labels = cv2.connectedComponents(opened, connectivity=8)
+        if n < 2:
+            return []  # nothing is thicker than this: no body in the blob
+        grow = cv2.getStructuringElement(cv2.MORPH_ELLIPSE, (2 * (r // 2) + 1, 2 * (r // 2) + 1))
+        parts = []
+        for k in range(1, n):
+            part = cv2.bitwise_and(blob, cv2.dilate(cv2.compare(labels, k, cv2.CMP_EQ), grow))
+            cs, _ = cv2.findContours(part, cv2.RETR_EXTERNAL, cv2.CHAIN_APPROX_NONE)
+            c = max(cs, key=cv2.contourArea)
+            area = float(cv2.contourArea(c))
+            if area >= min_area:
+                parts.append((c, area))
+        if parts and all(_solid_enough(c, a, min_solidity, min_extent) for c, a in parts):
+            return [c for c, _ in parts]
+    return []
+
+
 def _extent(d: Detection) -> float:
     w, h = d.box[2] - d.box[0] + 1.0, d.box[3] - d.box[1] + 1.0
     return float(cv2.contourArea(d.contour.astype(np.float32))) / (w * h)
@@ -175,7 +225,8 @@ class MotionDetector:
     (MOG2's squared Mahalanobis distance for foreground), `absorb_s` (how long a stopped object stays
     foreground), `warmup_s`, `min_area` (None: max(80, 2.5e-4 x frame area)), `min_solidity`, `min_extent`, `refine`,
     `size_to_class(box, area_px) -> class` (without calibration a blob's size says little, so every blob is
-    `default_class` unless a hook is given).
+    `default_class` unless a hook is given), `part_score` (the score of the compact parts of a ragged blob:
+    below the tracker's `high_score`, so that a part continues a track but starts none).
     """
 
     def __init__(
@@ -202,6 +253,7 @@ class MotionDetector:
         min_solidity: float = 0.6,
         min_extent: float = 0.3,
         smooth_px: float = 1.0,
+        part_score: float = 0.3,
     ) -> None:
         if algorithm not in ("mog2", "knn"):
             raise DetectorError(f"motion algorithm must be 'mog2' or 'knn', got {algorithm!r}")
@@ -237,6 +289,9 @@ class MotionDetector:
         self.min_solidity = float(min_solidity)
         self.min_extent = float(min_extent)
         self.smooth_px = float(smooth_px)
+        if not 0.0 <= part_score <= 1.0:
+            raise DetectorError(f"part_score must be in [0, 1], got {part_score}")
+        self.part_score = float(part_score)
         self.reset()
 
     def reset(self) -> None:
@@ -381,16 +436,45 @@ class MotionDetector:
             return []
         if self.refine:
             self._background()
+        contours, is_part = self._cut_ragged(contours, min_area_work)
         out: list[Detection] = []
         smoothed = smooth_outlines([c.reshape(-1, 2) for c in contours], self.smooth_px)
-        for c, pts in zip(contours, smoothed, strict=True):
+        for c, pts, part in zip(contours, smoothed, is_part, strict=True):
             det = self._refined(frame, small.shape, c, sx, sy) if self.refine and self._bg is not None else None
-            out.append(det if det is not None else self._coarse(c, pts, sx, sy))
+            det = det if det is not None else self._coarse(c, pts, sx, sy)
+            if part:
+                det.score = self.part_score
+            out.append(det)
         # a vehicle is a compact blob filling much of its box; flicker of edges and foliage makes ragged,
-        # hollow ones (low solidity) and thin diagonal streaks (low extent: blob area / box area)
-        return [d for d in out if d.score >= self.min_solidity and _extent(d) >= self.min_extent]
+        # hollow ones (low solidity) and thin diagonal streaks (low extent: blob area / box area); the parts
+        # cut out of a ragged blob passed those tests at work resolution already
+        return [
+            d
+            for d, part in zip(out, is_part, strict=True)
+            if (part or d.score >= self.min_solidity) and _extent(d) >= self.min_extent
+        ]
 
     # -- helpers ----------------------------------------------------------------------------------------
+
+    def _cut_ragged(self, contours: list[np.ndarray], min_area: float) -> tuple[list[np.ndarray], list[bool]]:
+        """``contours`` with each blob that fails the shape tests replaced by its compact parts
+        (`compact_parts`), if it has any, and which of the outlines are such parts."""
+        out: list[np.ndarray] = []
+        is_part: list[bool] = []
+        for c in contours:
+            parts = []
+            if not _solid_enough(c, float(cv2.contourArea(c)), self.min_solidity, self.min_extent):
+                x, y, w, h = cv2.boundingRect(c)
+                # (one pixel of margin: the opening must see background round the blob, not the crop's edge)
+                blob = np.zeros((h + 2, w + 2), np.uint8)
+                cv2.drawContours(blob, [c], -1, 255, -1, offset=(1 - x, 1 - y))
+                parts = [
+                    p + np.array([x - 1, y - 1], dtype=p.dtype)
+                    for p in compact_parts(blob, self.min_solidity, self.min_extent, min_area)
+                ]
+            out.extend(parts or [c])
+            is_part.extend([True] * len(parts) or [False])
+        return out, is_part
 
     def _background(self) -> np.ndarray:
         """The model's background image, refreshed every `background_every` calls (it changes slowly)."""
