@@ -457,8 +457,10 @@ class MotionDetector:
     # -- helpers ----------------------------------------------------------------------------------------
 
     def _cut_ragged(self, contours: list[np.ndarray], min_area: float) -> tuple[list[np.ndarray], list[bool]]:
-        """``contours`` with each blob that fails the shape tests replaced by its compact parts
-        (`compact_parts`), if it has any, and which of the outlines are such parts."""
+        """``contours`` with each blob that fails the shape tests on its raw work-resolution outline
+        replaced by its compact parts (`compact_parts`), if it has any, and which of the outlines are such
+        parts.  (The final tests run on the smoothed full-resolution outline; a blob on the edge of passing
+        may pass one and not the other, and is then cut, its parts carrying tracks on but starting none.)"""
         out: list[np.ndarray] = []
         is_part: list[bool] = []
         for c in contours:
