@@ -464,19 +464,27 @@ class MotionDetector:
         out: list[np.ndarray] = []
         is_part: list[bool] = []
         for c in contours:
-            parts = []
-            if not _solid_enough(c, float(cv2.contourArea(c)), self.min_solidity, self.min_extent):
-                x, y, w, h = cv2.boundingRect(c)
-                # (one pixel of margin: the opening must see background round the blob, not the crop's edge)
-                blob = np.zeros((h + 2, w + 2), np.uint8)
-                cv2.drawContours(blob, [c], -1, 255, -1, offset=(1 - x, 1 - y))
-                parts = [
-                    p + np.array([x - 1, y - 1], dtype=p.dtype)
-                    for p in compact_parts(blob, self.min_solidity, self.min_extent, min_area)
-                ]
-            out.extend(parts or [c])
-            is_part.extend([True] * len(parts) or [False])
+            parts = (
+                []
+                if _solid_enough(c, float(cv2.contourArea(c)), self.min_solidity, self.min_extent)
+                else self._parts(c, min_area)
+            )
+            if parts:
+                out.extend(parts)
+                is_part.extend([True] * len(parts))
+            else:
+                out.append(c)
+                is_part.append(False)
         return out, is_part
+
+    def _parts(self, c: np.ndarray, min_area: float) -> list[np.ndarray]:
+        """`compact_parts` of the blob with work-resolution outline ``c``, as outlines in work pixels."""
+        x, y, w, h = cv2.boundingRect(c)
+        # (one pixel of margin: the opening must see background round the blob, not the crop's edge)
+        blob = np.zeros((h + 2, w + 2), np.uint8)
+        cv2.drawContours(blob, [c], -1, 255, -1, offset=(1 - x, 1 - y))
+        shift = np.array([x - 1, y - 1], dtype=c.dtype)
+        return [p + shift for p in compact_parts(blob, self.min_solidity, self.min_extent, min_area)]
 
     def _background(self) -> np.ndarray:
         """The model's background image, refreshed every `background_every` calls (it changes slowly)."""
