@@ -162,7 +162,7 @@ def test_shadow_reclassification_matches_the_full_frame_form(banded: bool, night
             bg, small = bg // 6, small // 6
         model = _with_band() if banded else ShadowModel(min_ratio=0.5, min_mass=10.0)
         ref_model = copy.deepcopy(model)
-        det.shadows, det._bg, det._bg_age, det._bg_grid = model, bg, 1, None
+        det.shadows, det._bg, det._bg_age, det._bg_derived = model, bg, 1, {}
         got, want = fg.copy(), fg.copy()
         det._reclassify_shadows(got, small, 1.0)
         _reference_reclassify(want, small, bg, ref_model, 1.0)

@@ -315,8 +315,8 @@ class MotionDetector:
         self._frame_shape: tuple[int, int] | None = None
         self._bg: np.ndarray | None = None
         self._bg_age = 0
-        self._bg_grid: tuple[np.ndarray, int, np.ndarray] | None = None
-        self._bg_dark: tuple[np.ndarray, bool] | None = None
+        # What is derived from the background image (`_of_background`), dropped with each new image.
+        self._bg_derived: dict[tuple, object] = {}
         self.last_mask: np.ndarray | None = None  # the cleaned work-resolution mask, for debugging/annotation
 
     # -- per-frame -------------------------------------------------------------------------------------
@@ -491,15 +491,22 @@ class MotionDetector:
         if self._bg is None or self._bg_age >= self.background_every:
             self._bg = self._sub.getBackgroundImage()
             self._bg_age = 0
+            self._bg_derived = {}
         self._bg_age += 1
         return self._bg
 
-    def _dark(self, bg: np.ndarray) -> bool:
-        """Whether the background image ``bg`` is a dark scene's (median grey under `DARK_SCENE_LEVEL`), kept
-        until the background image changes."""
-        if self._bg_dark is None or self._bg_dark[0] is not bg:
-            self._bg_dark = (bg, float(np.median(_channel_sum(bg[::4, ::4]))) / 3.0 - 1.0 < DARK_SCENE_LEVEL)
-        return self._bg_dark[1]
+    def _of_background(self, key: tuple, make: Callable[[np.ndarray], object]) -> object:
+        """``make(background image)``, computed once per background image and ``key`` (after `_background`)."""
+        if key not in self._bg_derived:
+            self._bg_derived[key] = make(self._bg)
+        return self._bg_derived[key]
+
+    def _dark(self) -> bool:
+        """Whether the background image is a dark scene's (median grey under `DARK_SCENE_LEVEL`)."""
+        return bool(
+            self._of_background(("dark",), lambda bg: float(np.median(_channel_sum(bg[::4, ::4]))) / 3.0 - 1.0)
+            < DARK_SCENE_LEVEL
+        )
 
     def _reclassify_shadows(self, fg: np.ndarray, small: np.ndarray, t: float) -> None:
         """Shadow candidates (127) outside the scene's learnt cast-shadow band become foreground (in place)."""
@@ -525,7 +532,7 @@ class MotionDetector:
             # No evidence of the scene's shadow ratio: MOG2's labels stand, unless the scene is dark.  With
             # no sun there is no cast shadow, and what MOG2 calls shadow is the vehicles' own faces, darker
             # than the lit road (a night scene lost most of each body to it).
-            if self._dark(bg):
+            if self._dark():
                 _join_bodies(fg, every[:, 0], every[:, 1])
             return
         shadow = self.shadows.is_shadow(ratio)
@@ -543,7 +550,8 @@ class MotionDetector:
         # frame's overall ratio are that, not bodies.  And a body is part of a vehicle: only candidates
         # connected to true foreground are taken in.
         step = max(1, int(math.sqrt(small.shape[0] * small.shape[1] / 2000)))
-        overall = float(np.median(_channel_sum(small[::step, ::step]) / self._background_grid(bg, step)))
+        grid = self._of_background(("grid", step), lambda bg: _channel_sum(bg[::step, ::step]))
+        overall = float(np.median(_channel_sum(small[::step, ::step]) / grid))
         dev = np.abs(ratio / overall - 1.0)
         body = ~shadow & (dev > LIGHTING_TOLERANCE)
         # In a frame whose brightness has not changed, nothing is lighting: a candidate only a few per cent
@@ -557,12 +565,6 @@ class MotionDetector:
         if not body.any():
             return
         _join_bodies(fg, xs[body], ys[body])
-
-    def _background_grid(self, bg: np.ndarray, step: int) -> np.ndarray:
-        """`_channel_sum` of every `step`-th background pixel, kept until the background image changes."""
-        if self._bg_grid is None or self._bg_grid[0] is not bg or self._bg_grid[1] != step:
-            self._bg_grid = (bg, step, _channel_sum(bg[::step, ::step]))
-        return self._bg_grid[2]
 
     def _clean(self, mask: np.ndarray, ww: int) -> np.ndarray:
         k_open = self.open_px
