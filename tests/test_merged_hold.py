@@ -5,16 +5,12 @@ from __future__ import annotations
 
 from dataclasses import dataclass
 
-import cv2
 import numpy as np
+from _edge_camera import FPS, box_corners, edge_calibration, outline_detection, run_states
 
-from service.geometry import road_to_image
-from service.pipeline import CameraPipeline, PipelineConfig
-from service.synth.camera import SynthCamera
-from service.synth.vehicles import boxes3d, footprints
+from service.pipeline import PipelineConfig
 from service.types import Detection
 
-FPS = 25.0
 FRAMES = 125  # 5 s
 MERGE = range(40, 90)  # 2 s in one blob with a car that is never seen alone
 
@@ -32,8 +28,7 @@ class _Car:
         return self.x0 + self.speed * (t if self.stop_t is None else min(t, self.stop_t))
 
     def corners(self, cal, t: float) -> np.ndarray:
-        fp = footprints(np.array([self.x(t)]), np.array([self.y]), np.zeros(1), self.length, self.width)
-        return road_to_image(cal, boxes3d(fp, np.array([1.5]))[0])
+        return box_corners(cal, self.x(t), self.y, self.length, self.width)
 
 
 class _Camera:
@@ -46,21 +41,16 @@ class _Camera:
         pts = self.car.corners(self.cal, t)
         if int(round(t * FPS)) in self.merge:
             pts = np.concatenate([pts, self.tailgater.corners(self.cal, t)])
-        hull = cv2.convexHull(pts.astype(np.float32)).reshape(-1, 2).astype(np.float64)
-        box = np.concatenate([pts.min(axis=0), pts.max(axis=0)])
-        return [Detection(box=box, score=0.9, cls="car", contour=hull)]
+        return [outline_detection(pts)]
 
 
 def _run(car: _Car, tailgater: _Car, config: PipelineConfig, merge: range = MERGE) -> list[tuple[float, float, float]]:
     """Per frame (one vehicle is reported throughout): (x_m, speed km/h, footprint length m)."""
-    cal = SynthCamera(width=1280, height=720, height_m=8.0, pitch_deg=20.0, yaw_deg=-8.0, fov_deg=60.0).calibration()
-    pipe = CameraPipeline(cal, _Camera(cal, car, tailgater, merge), config)
-    frame = np.zeros((720, 1280, 3), np.uint8)
+    cal = edge_calibration()
     out = []
-    for k in range(FRAMES):
-        vehicles = pipe.process(frame, k / FPS, k).state.vehicles
+    for k, st in enumerate(run_states(cal, _Camera(cal, car, tailgater, merge), config, FRAMES)):
         if k >= 10:  # (reported from its third fix on)
-            (v,) = vehicles
+            (v,) = st.vehicles
             out.append((v.x_m, v.speed_kmh, float(np.ptp(np.asarray(v.footprint_m)[:, 0]))))
     return out
 
@@ -114,14 +104,12 @@ def test_a_blob_longer_than_any_vehicle_is_not_reported_as_one() -> None:
     # no road vehicle is that long (PipelineConfig.max_vehicle_length_m), so nothing is reported for it,
     # until the blob is the car alone again; with the limit lifted the 30 m "vehicle" is reported.
     car, queue = _Car(x0=45.0, y=0.0, speed=20.0), _Car(x0=20.0, y=0.0, speed=20.0)
-    cal = SynthCamera(width=1280, height=720, height_m=8.0, pitch_deg=20.0, yaw_deg=-8.0, fov_deg=60.0).calibration()
-    frame = np.zeros((720, 1280, 3), np.uint8)
+    cal = edge_calibration()
 
     def lengths(config: PipelineConfig) -> list[list[float]]:
-        pipe = CameraPipeline(cal, _Camera(cal, car, queue, range(0, 40)), config)
         return [
-            [float(np.ptp(np.asarray(v.footprint_m)[:, 0])) for v in pipe.process(frame, k / FPS, k).state.vehicles]
-            for k in range(80)
+            [float(np.ptp(np.asarray(v.footprint_m)[:, 0])) for v in st.vehicles]
+            for st in run_states(cal, _Camera(cal, car, queue, range(0, 40)), config, 80)
         ]
 
     lifted = lengths(PipelineConfig(max_vehicle_length_m=1e9))

@@ -4,17 +4,14 @@ from __future__ import annotations
 
 from dataclasses import dataclass
 
-import cv2
 import numpy as np
 import pytest
+from _edge_camera import FPS, box_corners, edge_calibration, outline_detection, run_states
 
-from service.geometry import road_to_image
-from service.pipeline import CameraPipeline, PipelineConfig
-from service.synth.camera import SynthCamera
+from service.pipeline import PipelineConfig
 from service.tracking import Tracker
 from service.types import Detection
 
-FPS = 25.0
 SECONDS = 3.5
 # 0.8 s unseen (a passing truck hides it): at 30 m/s the image tracker's coasting box has lost it by then.
 GAP = set(range(20, 40))
@@ -38,29 +35,19 @@ class _Camera:
 
     def detect(self, frame: np.ndarray, t: float) -> list[Detection]:
         k = int(round(t * FPS))
-        out = []
-        for c in self.cars:
-            if c.frames is not None and k not in c.frames:
-                continue
-            centre = np.array([c.x0 + c.speed * t, c.y, 0.0])
-            off = np.array(
-                np.meshgrid([-c.length / 2, c.length / 2], [-c.width / 2, c.width / 2], [0.0, 1.5], indexing="ij")
-            )
-            pts = road_to_image(self.cal, centre[None, :] + off.reshape(3, -1).T)
-            hull = cv2.convexHull(pts.astype(np.float32)).reshape(-1, 2).astype(np.float64)
-            box = np.concatenate([pts.min(axis=0), pts.max(axis=0)])
-            out.append(Detection(box=box, score=0.9, cls="car", contour=hull))
-        return out
+        return [
+            outline_detection(box_corners(self.cal, c.x0 + c.speed * t, c.y, c.length, c.width))
+            for c in self.cars
+            if c.frames is None or k in c.frames
+        ]
 
 
 def _run(cars: list[_Car], config: PipelineConfig) -> list[dict[int, tuple[float, float]]]:
     """Per frame: reported vehicle id -> (x_m, speed km/h)."""
-    cal = SynthCamera(width=1280, height=720, height_m=8.0, pitch_deg=20.0, yaw_deg=-8.0, fov_deg=60.0).calibration()
-    pipe = CameraPipeline(cal, _Camera(cal, cars), config)
-    frame = np.zeros((720, 1280, 3), np.uint8)
+    cal = edge_calibration()
     return [
-        {v.id: (v.x_m, v.speed_kmh) for v in pipe.process(frame, k / FPS, k).state.vehicles}
-        for k in range(int(SECONDS * FPS))
+        {v.id: (v.x_m, v.speed_kmh) for v in st.vehicles}
+        for st in run_states(cal, _Camera(cal, cars), config, int(SECONDS * FPS))
     ]
 
 

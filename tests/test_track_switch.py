@@ -4,23 +4,19 @@ from __future__ import annotations
 
 import numpy as np
 import pytest
+from _edge_camera import FPS, box_corners, edge_calibration, outline_detection, run_states
 
-from service.pipeline import CameraPipeline, PipelineConfig
-from service.synth.camera import SynthCamera
+from service.pipeline import PipelineConfig
 from service.tracking import Tracker
 from service.types import Detection
 
-FPS = 25.0
 T_SWITCH = 3.0
 KMH_A, KMH_B = 8.0 * 3.6, 16.0 * 3.6
 
 
-def _outline(cal, centre: np.ndarray) -> np.ndarray:
-    """Image corners (8,2) of a 4.5 x 1.8 x 1.5 m box standing at road position ``centre``."""
-    from service.geometry import road_to_image
-
-    off = np.array(np.meshgrid([-2.25, 2.25], [-0.9, 0.9], [0.0, 1.5], indexing="ij")).reshape(3, -1).T
-    return road_to_image(cal, np.concatenate([centre, [0.0]])[None, :] + off)
+def _car(cal, centre: np.ndarray) -> Detection:
+    """The detection of a 4.5 x 1.8 x 1.5 m box standing at road position ``centre``."""
+    return outline_detection(box_corners(cal, float(centre[0]), float(centre[1])))
 
 
 class _HandoverCamera:
@@ -44,21 +40,16 @@ class _HandoverCamera:
         return np.array([40.0 + 8.0 * T_SWITCH + 11.0 + 16.0 * (t - T_SWITCH), 0.0])
 
     def detect(self, frame: np.ndarray, t: float) -> list[Detection]:
-        import cv2
-
         k = int(round(t * FPS))
-        pts = _outline(self.cal, self.car_b(t) if self.b_shown(k) else self.car_a(t))
-        hull = cv2.convexHull(pts.astype(np.float32)).reshape(-1, 2).astype(np.float64)
-        return [Detection(box=np.concatenate([pts.min(axis=0), pts.max(axis=0)]), score=0.9, cls="car", contour=hull)]
+        return [_car(self.cal, self.car_b(t) if self.b_shown(k) else self.car_a(t))]
 
 
 def _run(config: PipelineConfig, only: set[int] | None = None, seconds: float = 5.0) -> list[dict[int, float]]:
     """Per frame: reported vehicle id -> speed (km/h)."""
-    cal = SynthCamera(width=1280, height=720, height_m=8.0, pitch_deg=20.0, yaw_deg=-8.0, fov_deg=60.0).calibration()
-    pipe = CameraPipeline(cal, _HandoverCamera(cal, only), config)
-    frame = np.zeros((720, 1280, 3), np.uint8)
+    cal = edge_calibration()
     return [
-        {v.id: v.speed_kmh for v in pipe.process(frame, k / FPS, k).state.vehicles} for k in range(int(seconds * FPS))
+        {v.id: v.speed_kmh for v in st.vehicles}
+        for st in run_states(cal, _HandoverCamera(cal, only), config, int(seconds * FPS))
     ]
 
 
@@ -116,14 +107,11 @@ class _GapCamera(_HandoverCamera):
 def test_a_far_fix_held_too_long_starts_no_course() -> None:
     """B's first fix, 0.6 s before the next, is stale by then: with the default `switch_hold_s` the split
     waits for a second fresh fix; were it kept, the split would come one frame earlier."""
-    cal = SynthCamera(width=1280, height=720, height_m=8.0, pitch_deg=20.0, yaw_deg=-8.0, fov_deg=60.0).calibration()
-    frame = np.zeros((720, 1280, 3), np.uint8)
+    cal = edge_calibration()
 
     def first_new_id(cfg: PipelineConfig) -> int:
-        pipe = CameraPipeline(cal, _GapCamera(cal), cfg)
-        for k in range(int(5.0 * FPS)):
-            ids = {v.id for v in pipe.process(frame, k / FPS, k).state.vehicles}
-            if ids - {1}:
+        for k, st in enumerate(run_states(cal, _GapCamera(cal), cfg, int(5.0 * FPS))):
+            if {v.id for v in st.vehicles} - {1}:
                 return k
         raise AssertionError("no new vehicle")
 
@@ -140,28 +128,22 @@ class _StaleCamera:
         self.cal = cal
 
     def detect(self, frame: np.ndarray, t: float) -> list[Detection]:
-        import cv2
-
         k = int(round(t * FPS))
         if self.SEEN <= k < self.SEEN + self.GAP:
             return []
         t_b = (self.SEEN + self.GAP) / FPS
         centre = np.array([60.0 + 20.0 * t, 0.0]) if k < self.SEEN else np.array([48.0 + 40.0 * t_b - 20.0 * t, 0.0])
-        pts = _outline(self.cal, centre)
-        hull = cv2.convexHull(pts.astype(np.float32)).reshape(-1, 2).astype(np.float64)
-        return [Detection(box=np.concatenate([pts.min(axis=0), pts.max(axis=0)]), score=0.9, cls="car", contour=hull)]
+        return [_car(self.cal, centre)]
 
 
 def test_after_a_long_coast_a_far_fix_is_another_vehicle_whatever_the_spread() -> None:
     """A young track's course, run on for a second unseen, is spread over metres: B's fixes lie within its
     5 sigmas, so without `switch_stale_s` A's id goes on with B and its speed swings through zero."""
-    cal = SynthCamera(width=1280, height=720, height_m=8.0, pitch_deg=20.0, yaw_deg=-8.0, fov_deg=60.0).calibration()
-    frame = np.zeros((720, 1280, 3), np.uint8)
+    cal = edge_calibration()
 
     def run(cfg: PipelineConfig) -> list[dict[int, float]]:
-        pipe = CameraPipeline(cal, _StaleCamera(cal), cfg)
         n = _StaleCamera.SEEN + _StaleCamera.GAP + 30
-        return [{v.id: v.speed_kmh for v in pipe.process(frame, k / FPS, k).state.vehicles} for k in range(n)]
+        return [{v.id: v.speed_kmh for v in st.vehicles} for st in run_states(cal, _StaleCamera(cal), cfg, n)]
 
     back = _StaleCamera.SEEN + _StaleCamera.GAP
     plain = run(PipelineConfig(switch_stale_s=0.0))
