@@ -355,11 +355,16 @@ class CameraPipeline:
         rec.dims = [*rec.dims[-(4 * cfg.dims_history - 1) :], (float(size[0]), float(size[1]))]
         return True
 
+    def _clock_behind(self, t: float) -> bool:
+        """Whether the kinematics have a clock and frame time ``t`` is past it: the tests that compare this
+        frame's fixes with the vehicles' courses need predictions to ``t`` (`_predicted_now`)."""
+        clock = self.kinematics.clock
+        return clock is not None and t > clock
+
     def _holds_course(self, tid: int, rec: VehicleRecord, fp: np.ndarray, t: float) -> bool:
         """Whether footprint `fp` contains track ``tid``'s footprint where the track's course puts it now
         (to `dims_floor_m`): a box of another size that still holds the vehicle (`merged_hold_s`)."""
-        clock = self.kinematics.clock
-        if clock is None or t <= clock or tid not in self.kinematics:
+        if not self._clock_behind(t) or tid not in self.kinematics:
             return False
         mean, _ = self._predicted_now(np.array([tid], dtype=np.int64), t)
         pred = mean[0] + rec.footprint_rel
@@ -388,7 +393,7 @@ class CameraPipeline:
             ids = np.fromiter(measured, dtype=np.int64, count=len(measured))
             xy = np.stack([measured[i][0] for i in ids.tolist()])
             self._update_kinematics(ids, t, xy, [measured[i][1] for i in ids.tolist()])
-        elif self.kinematics.clock is not None and t > self.kinematics.clock:
+        elif self._clock_behind(t):
             # No fix this frame: the vehicles that coast are still reported where they are now, not
             # where the last fix of any vehicle left the clock.
             self.kinematics.advance(t)
@@ -409,12 +414,10 @@ class CameraPipeline:
         """New tracks that continue a lost vehicle's course take its id (`relink_*`): in the tracker,
         the records, ``measured`` and ``tracks`` (whose lost entry, if it was coasting there, goes)."""
         cfg = self.config
-        clock = self.kinematics.clock
-        if cfg.relink_gap_s <= 0 or clock is None or t <= clock:
+        if cfg.relink_gap_s <= 0 or not self._clock_behind(t):
             return
+        new = [i for i in measured if i not in self.kinematics]
         known = self.kinematics.ids
-        known_set = set(known.tolist())
-        new = [i for i in measured if i not in known_set]
         if not new or not known.size:
             return
         seen = {tr.id for tr in tracks if tr.time_since_update == 0}
@@ -531,8 +534,7 @@ class CameraPipeline:
         held fixes (outliers), and so does a hold older than `switch_hold_s`.
         """
         cfg = self.config
-        clock = self.kinematics.clock
-        if cfg.switch_min_jump_m <= 0 or clock is None or t <= clock:
+        if cfg.switch_min_jump_m <= 0 or not self._clock_behind(t):
             return {}
         ids = np.array([i for i in measured if i in self.kinematics], dtype=np.int64)
         if ids.size == 0:
