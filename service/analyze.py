@@ -116,7 +116,7 @@ def analyze_video(
             n_alerts += len(res.alerts)
             for v in res.state.vehicles:
                 rec = res.records.get(v.id)
-                if rec is None or rec.contact_px is None or not rec.measured:
+                if rec is None or rec.contact_px is None or not rec.measured or rec.cut:
                     continue
                 car = cars.setdefault(v.id, CarTrack(cls=v.cls))
                 car.frames.append(idx)

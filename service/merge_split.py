@@ -27,7 +27,16 @@ import numpy as np
 from service.calibration import Calibration
 from service.geometry import road_to_image
 
-__all__ = ["MergeConfig", "MergeSplit", "box_extents", "shift_fit", "side_owners", "side_tolerance", "split_merged"]
+__all__ = [
+    "MergeConfig",
+    "MergeSplit",
+    "box_extents",
+    "clipped_extents",
+    "shift_fit",
+    "side_owners",
+    "side_tolerance",
+    "split_merged",
+]
 
 
 @dataclass
@@ -168,6 +177,44 @@ def box_extents(cal: Calibration, rel_corners: np.ndarray, centres: np.ndarray) 
     return np.concatenate([img.min(axis=1), img.max(axis=1)], axis=1)
 
 
+# The 28 segments between a box's 8 corners, as (first, second) corner indices.
+_SEG_A, _SEG_B = np.triu_indices(8, k=1)
+
+
+def clipped_extents(
+    cal: Calibration, rel_corners: np.ndarray, centres: np.ndarray, frame_size: tuple[int, int]
+) -> np.ndarray:
+    """Image extents (K,4) of the part of each 3D box (as `box_extents`) inside a (width, height) frame.
+
+    What a detector sees of a vehicle the frame's edge cuts: the box's image hull clipped to the frame.
+    The clipped hull's extremes are corners inside the frame or points where a hull edge crosses a
+    border; every segment between two corners lies in the (convex) hull, so the extremes of the
+    corners inside and of all 28 segments' border crossings are the clipped hull's (NaN: none inside).
+    """
+    k = rel_corners.shape[0]
+    pts = rel_corners + np.concatenate([centres, np.zeros((k, 1))], axis=1)[:, None, :]
+    img = road_to_image(cal, pts.reshape(-1, 3)).reshape(k, 8, 2)
+    hi = np.array([frame_size[0] - 1.0, frame_size[1] - 1.0])
+    a, b = img[:, _SEG_A], img[:, _SEG_B]  # (K,28,2)
+    cand, ok = [img], [np.all((img >= 0.0) & (img <= hi), axis=2)]
+    with np.errstate(divide="ignore", invalid="ignore"):
+        for axis in (0, 1):
+            for line in (0.0, hi[axis]):
+                s = (line - a[..., axis]) / (b[..., axis] - a[..., axis])  # (K,28) where the segment meets it
+                p = a + s[..., None] * (b - a)
+                p[..., axis] = line
+                other = p[..., 1 - axis]
+                cand.append(p)
+                ok.append((s >= 0.0) & (s <= 1.0) & (other >= 0.0) & (other <= hi[1 - axis]))
+    q = np.concatenate(cand, axis=1)  # (K, 8 + 4*28, 2)
+    valid = np.concatenate(ok, axis=1)[..., None]
+    lo_q = np.where(valid, q, np.inf).min(axis=1)
+    hi_q = np.where(valid, q, -np.inf).max(axis=1)
+    out = np.concatenate([lo_q, hi_q], axis=1)
+    out[~valid.any(axis=(1, 2))] = np.nan
+    return out
+
+
 def shift_fit(
     cal: Calibration,
     rel_corners: np.ndarray,
@@ -177,6 +224,7 @@ def shift_fit(
     side_std_px: float,
     prior_std_m: float = 100.0,
     iterations: int = 2,
+    frame_size: tuple[int, int] | None = None,
 ) -> tuple[np.ndarray, np.ndarray]:
     """Road centres (K,2) and their covariances (K,2,2) that put each vehicle's known 3D box where
     the image sides it owns are seen.
@@ -185,7 +233,8 @@ def shift_fit(
     is moved on the road from its predicted centre until its projected box's owned sides meet
     the blob's (Gauss-Newton on the road shift; side noise ``side_std_px``).  One owned side
     measures one direction only: the covariance is then long (``prior_std_m``) across it, which
-    a Kalman update reads as no information there.
+    a Kalman update reads as no information there.  With ``frame_size`` the projected boxes are
+    clipped to the frame first (`clipped_extents`): a vehicle the frame's edge cuts.
     """
     rel = np.asarray(rel_corners, dtype=float).reshape(-1, 8, 3)
     c = np.asarray(centres, dtype=float).reshape(-1, 2).copy()
@@ -195,11 +244,15 @@ def shift_fit(
     step = 0.05  # metres: finite differences of the projected sides
     prior = np.eye(2) / prior_std_m**2
     info = np.broadcast_to(prior, (k, 2, 2))
+
+    def extents(centre: np.ndarray) -> np.ndarray:
+        if frame_size is None:
+            return box_extents(cal, rel, centre)
+        return clipped_extents(cal, rel, centre, frame_size)
+
     for _ in range(iterations):
-        base = box_extents(cal, rel, c)
-        jac = np.stack(
-            [(box_extents(cal, rel, c + step * e) - base) / step for e in np.eye(2)], axis=2
-        )  # (K,4,2) pixels per metre
+        base = extents(c)
+        jac = np.stack([(extents(c + step * e) - base) / step for e in np.eye(2)], axis=2)  # (K,4,2) px per m
         r = np.where(w > 0, obs - base, 0.0)
         info = np.einsum("ksa,ks,ksb->kab", jac, w, jac) + prior
         grad = np.einsum("ksa,ks,ks->ka", jac, w, r)

@@ -15,7 +15,7 @@ from service.calibration import Calibration
 from service.danger import FrameMeasures
 from service.danger_config import DangerConfig
 from service.detect.base import Detector
-from service.detect.filters import FilterConfig, boxes_of, filter_detections
+from service.detect.filters import FilterConfig, border_sides, boxes_of, filter_detections
 from service.events import EventEngine
 from service.geometry import image_to_road, road_to_image
 from service.kinematics import KinematicsConfig, RoadKinematics, road_noise_std
@@ -69,6 +69,11 @@ class PipelineConfig:
     max_vehicle_length_m: float = 25.25
     # Touching vehicles in one blob told apart by their tracks' predictions (merge_split.py).
     merge: MergeConfig = field(default_factory=MergeConfig)
+    # A known vehicle cut by the frame's edge (leaving the picture, or stopped at its edge) is still
+    # measured: its last whole 3D box is moved on the road until the sides of its image box that the
+    # frame did not cut match (`shift_fit`, as for a merged blob's members), within `merge.gate_chi2`
+    # of its course.  False: such vehicles coast unmeasured.
+    measure_cut: bool = True
     # A fix this far from the track's kinematic prediction, in metres and in standard deviations
     # (both), is another vehicle: the image box went on with it (a track that left the picture
     # taken over by one entering there, a blob handed across).  The track gets a new id, so that
@@ -122,6 +127,7 @@ class VehicleRecord:
     box3d: Box3D | None = None
     contact_px: np.ndarray | None = None  # image point of the footprint centre (BrnoCompSpeed posX/posY)
     measured: bool = False  # measured this frame
+    cut: bool = False  # ... from an image box the frame's edge cut (`measure_cut`): not its whole outline
     dims: list[tuple[float, float]] = field(default_factory=list)  # recent (length, width), metres
     size_rejects: int = 0  # boxes in a row refused for their size
     rejects_since: float = 0.0  # time of the first of them
@@ -189,6 +195,7 @@ class CameraPipeline:
         lap("track")
         measured = self._measure(tracks, dets, fully_visible, set(parts), t)
         measured.update(self._measure_parts(tracks, parts))
+        measured.update(self._measure_cut(tracks, dets, fully_visible, parts, t))
         lap("box3d")
         batch = self._kinematics(tracks, measured, t)
         lap("kinematics")
@@ -223,10 +230,7 @@ class CameraPipeline:
         if len(ids) < 2:
             return dets, fully_visible, {}
         centres, pcov = self._predicted_now(np.asarray(ids, dtype=np.int64), t)
-        # Each vehicle's last 3D box, about its footprint centre (corners, metres).
-        bounds = np.stack([self.records[i].box3d.bounds for i in ids])
-        rel = road_corners_m(self.cal, bounds)
-        rel[..., :2] -= ((bounds[:, [0, 2]] + bounds[:, [1, 3]]) / 2 * self.cal.metres_per_unit)[:, None, :]
+        rel = self._known_shapes(ids)
         splits = split_merged(boxes_of(dets), box_extents(self.cal, rel, centres), cfg.merge)
         if not splits:
             return dets, fully_visible, {}
@@ -236,14 +240,7 @@ class CameraPipeline:
             blob = np.broadcast_to(np.asarray(dets[s.det].box, dtype=float), (len(m), 4))
             xy, cov = shift_fit(self.cal, rel[m], centres[m], blob, s.owned, 2.0 * cfg.measurement_px)
             boxes = box_extents(self.cal, rel[m], xy)
-            # A fit the prediction cannot explain (a third, unknown vehicle in the blob; a member
-            # whose box was wrong) is no fix, nor one whose sides say too little (far away, a
-            # pixel is metres of road): that vehicle coasts rather than jumps.
-            d = xy - centres[m]
-            with np.errstate(invalid="ignore"):
-                d2 = np.einsum("ka,kab,kb->k", d, np.linalg.inv(pcov[m] + cov), d)
-                best = np.sqrt(np.linalg.eigvalsh(cov)[:, 0])
-            ok = np.all(np.isfinite(boxes), axis=1) & (d2 <= cfg.merge.gate_chi2) & (best <= cfg.max_measurement_std_m)
+            ok = self._fit_agrees(xy, cov, centres[m], pcov[m], boxes)
             if ok.sum() >= 2:
                 fits[s.det] = [
                     (ids[j], boxes[k], rel[j] + np.append(xy[k], 0.0), cov[k])
@@ -270,21 +267,97 @@ class CameraPipeline:
     ) -> dict[int, tuple[np.ndarray, np.ndarray]]:
         """The fixes of merged-blob parts whose track took the part cut for it."""
         out: dict[int, tuple[np.ndarray, np.ndarray]] = {}
-        mpu = self.cal.metres_per_unit
         for tr in tracks:
             part = parts.get(tr.extra.get("det_index")) if tr.time_since_update == 0 else None
             if part is None or part.track_id != tr.id or not part.visible or tr.id not in self.records:
                 continue
-            rec = self.records[tr.id]
-            lo, hi = part.corners.min(axis=0), part.corners.max(axis=0)
-            xy = (lo[:2] + hi[:2]) / 2
-            # The box where it was fitted: drawn, and the vehicle's shape for the next frame.
-            bounds = np.array([lo[0], hi[0], lo[1], hi[1], lo[2], hi[2]]) / mpu
-            rec.box3d = Box3D(road_to_image(self.cal, part.corners), bounds, rec.box3d.residual_px)
-            rec.measured = True
-            rec.size_rejects = 0
-            out[tr.id] = (xy, part.cov)
+            out[tr.id] = (self._place_box(self.records[tr.id], part.corners), part.cov)
         return out
+
+    def _known_shapes(self, ids: list[int]) -> np.ndarray:
+        """Corners (K,8,3) m of each known vehicle's last 3D box about its footprint centre."""
+        bounds = np.stack([self.records[i].box3d.bounds for i in ids])
+        rel = road_corners_m(self.cal, bounds)
+        rel[..., :2] -= ((bounds[:, [0, 2]] + bounds[:, [1, 3]]) / 2 * self.cal.metres_per_unit)[:, None, :]
+        return rel
+
+    def _measure_cut(
+        self, tracks: list[Track], dets: list, fully_visible: np.ndarray, parts: dict[int, _Part | None], t: float
+    ) -> dict[int, tuple[np.ndarray, np.ndarray]]:
+        """Fixes of known vehicles whose detection the frame's edge cuts (`measure_cut`).
+
+        The sides of the image box that keep off the border are the vehicle's own; its last whole 3D
+        box, moved on the road from its predicted centre until its projected sides meet those, is the
+        fix, with the covariance of what those sides measure.  Refused when the moved box would not
+        reach the border on a cut side (the blob is then not the vehicle cut, but something else), when
+        it lies beyond the gate of the vehicle's course, or when the sides say too little.
+        """
+        cfg = self.config
+        if not cfg.measure_cut or self._frame_size is None or not self._clock_behind(t):
+            return {}
+        todo = [
+            tr
+            for tr in tracks
+            if tr.time_since_update == 0
+            and tr.extra.get("det_index") is not None
+            and not fully_visible[tr.extra["det_index"]]
+            and tr.extra["det_index"] not in parts
+            and tr.id in self.kinematics
+            and (rec := self.records.get(tr.id)) is not None
+            and rec.box3d is not None
+            and len(rec.dims) >= cfg.dims_history
+        ]
+        if not todo:
+            return {}
+        ids = [tr.id for tr in todo]
+        obs = np.stack([np.asarray(dets[tr.extra["det_index"]].box, dtype=float) for tr in todo])
+        margin = (cfg.filters or FilterConfig()).border_margin
+        cut = border_sides(obs, self._frame_size, margin)
+        rel = self._known_shapes(ids)
+        centres, pcov = self._predicted_now(np.asarray(ids, dtype=np.int64), t)
+        xy, cov = shift_fit(self.cal, rel, centres, obs, ~cut, 2.0 * cfg.measurement_px, frame_size=self._frame_size)
+        fit = box_extents(self.cal, rel, xy)
+        w, h = self._frame_size
+        size = np.stack([fit[:, 2] - fit[:, 0], fit[:, 3] - fit[:, 1]] * 2, axis=1)
+        tol = np.maximum(cfg.merge.side_tol * size, cfg.merge.side_tol_px)
+        # On a cut side the whole box must reach the border (to the tolerance of a side fit): how far
+        # each fitted side stays inside the frame, in pixels.
+        inside = (fit - np.array([margin, margin, w - 1 - margin, h - 1 - margin])) * np.array([1, 1, -1, -1])
+        ok = self._fit_agrees(xy, cov, centres, pcov, fit) & np.all(~cut | (inside <= tol), axis=1)
+        out: dict[int, tuple[np.ndarray, np.ndarray]] = {}
+        for k in np.nonzero(ok)[0].tolist():
+            rec = self.records[ids[k]]
+            self._place_box(rec, rel[k] + np.append(xy[k], 0.0))
+            rec.cut = True
+            out[ids[k]] = (xy[k], cov[k])
+        return out
+
+    def _fit_agrees(
+        self, xy: np.ndarray, cov: np.ndarray, centres: np.ndarray, pcov: np.ndarray, extents: np.ndarray
+    ) -> np.ndarray:
+        """(K,) bool: which `shift_fit` fixes (K,2) with covariances (K,2,2) are fixes of their vehicles.
+
+        A fit the prediction (``centres``, ``pcov``) cannot explain (a third, unknown vehicle in a
+        blob; a box that was wrong) is none, nor one whose sides say too little (far away, a pixel is
+        metres of road), nor one whose box ``extents`` (K,4) do not project: that vehicle coasts
+        rather than jumps.
+        """
+        cfg = self.config
+        d = xy - centres
+        with np.errstate(invalid="ignore"):
+            d2 = np.einsum("ka,kab,kb->k", d, np.linalg.inv(pcov + cov), d)
+            best = np.sqrt(np.linalg.eigvalsh(cov)[:, 0])
+        return np.all(np.isfinite(extents), axis=1) & (d2 <= cfg.merge.gate_chi2) & (best <= cfg.max_measurement_std_m)
+
+    def _place_box(self, rec: VehicleRecord, corners: np.ndarray) -> np.ndarray:
+        """The vehicle measured this frame by its known box moved to ``corners`` (8,3) m: that box is
+        drawn, and is its shape for the next frame.  Returns the road centre (2,)."""
+        lo, hi = corners.min(axis=0), corners.max(axis=0)
+        bounds = np.array([lo[0], hi[0], lo[1], hi[1], lo[2], hi[2]]) / self.cal.metres_per_unit
+        rec.box3d = Box3D(road_to_image(self.cal, corners), bounds, rec.box3d.residual_px)
+        rec.measured = True
+        rec.size_rejects = 0
+        return (lo[:2] + hi[:2]) / 2
 
     def _measure(
         self, tracks: list[Track], dets: list, fully_visible: np.ndarray, parts: set[int], t: float
@@ -303,7 +376,7 @@ class CameraPipeline:
             and tr.extra["det_index"] not in parts
         ]
         for rec in self.records.values():
-            rec.measured = False
+            rec.measured = rec.cut = False
         if not todo:
             return {}
         boxes, _ = boxes3d_from_contours([tr.contour for tr in todo], self.cal)

@@ -52,7 +52,28 @@ def test_a_coasting_vehicle_the_camera_contradicts_is_not_reported(edge_stop: Pa
     # Unchecked, the track that took the stopped car's still blob coasts on the road at the other
     # car's 98 km/h, for seconds, to 100 m behind the camera.  And a far track near the horizon, whose
     # box grown by its size spans hundreds of metres of road, coasts from 217 to 370 m at 112 km/h
-    # unless an estimate beyond the range the camera can measure is not reported.
-    unchecked = _ghost_frames(edge_stop, tmp_path / "unchecked", PipelineConfig(coast_box_margin=None))
+    # unless an estimate beyond the range the camera can measure is not reported.  (The stopped car's
+    # track coasts only when its cut box is not measured, `measure_cut`.)
+    plain = PipelineConfig(coast_box_margin=None, measure_cut=False)
+    unchecked = _ghost_frames(edge_stop, tmp_path / "unchecked", plain)
     assert len(unchecked) > 50 and max(d for *_, d in unchecked) > 50.0
     assert _ghost_frames(edge_stop, tmp_path / "checked", PipelineConfig()) == []
+
+
+def test_a_car_that_breaks_down_at_the_frames_edge_is_reported_stopped(edge_stop: Path, tmp_path: Path) -> None:
+    # The same breakdown, 40 % in the picture: its last whole 3D box, fitted to the sides of its cut
+    # box that the frame did not make (`measure_cut`), puts it where it stands, and it is reported
+    # stopped within 5 s; unmeasured it coasts, unreported, and no one hears of it.
+    truth = json.loads((edge_stop / "truth.json").read_text())
+    (stop,) = truth["stopped"]
+    cal = load_calibration(edge_stop / "calibration.json")
+
+    def stopped_alerts(config: PipelineConfig, out: Path) -> list[dict]:
+        analyze_video(edge_stop / "video.mp4", cal, make_detector("motion"), out, config)
+        alerts = [json.loads(line) for line in (out / "alerts.jsonl").read_text().splitlines()]
+        return [a for a in alerts if a["type"] == "stopped_vehicle"]
+
+    (alert,) = stopped_alerts(PipelineConfig(), tmp_path / "cut")
+    assert 0.0 <= alert["t"] - stop["t_stop"] <= 5.0
+    assert np.hypot(*(np.asarray(alert["location_m"]) - stop["location_m"])) < 1.0
+    assert stopped_alerts(PipelineConfig(measure_cut=False), tmp_path / "plain") == []

@@ -12,6 +12,7 @@ from service.detect.base import box_contour
 from service.detect.filters import (
     FilterConfig,
     FilterError,
+    border_sides,
     filter_detections,
     fully_visible_mask,
     in_region_mask,
@@ -84,6 +85,17 @@ def test_fully_visible() -> None:
     boxes = np.array([[10, 10, 100, 100], [0, 10, 100, 100], [10, 10, 639, 100], [10, 10, 636, 357]], float)
     assert fully_visible_mask(boxes, (640, 360), margin=2).tolist() == [True, False, False, True]
     assert fully_visible_mask(boxes, (640, 360), margin=5).tolist() == [True, False, False, False]
+
+
+def test_border_sides_say_which_sides_the_frame_made() -> None:
+    boxes = np.array([[10, 10, 100, 100], [0, 10, 100, 359], [10, 0, 639, 100], [-4, -4, 700, 400]], float)
+    assert border_sides(boxes, (640, 360), margin=2).tolist() == [
+        [False, False, False, False],
+        [True, False, False, True],  # left and bottom
+        [False, True, True, False],  # top and right
+        [True, True, True, True],  # (beyond the frame counts as at its border)
+    ]
+    assert border_sides(np.zeros((0, 4)), (640, 360)).shape == (0, 4)
 
 
 def test_filter_detections_drops_small_and_off_road_and_flags_cut_ones() -> None:

@@ -184,3 +184,27 @@ def test_shift_fit_puts_the_box_where_its_owned_sides_are_seen() -> None:
     assert ev[0] < 0.5 and ev[1] > 20.0
     assert abs(xy[0, 0] - true[0, 0]) < 0.3 * abs(guess[0, 0] - true[0, 0])
     np.testing.assert_allclose(box_extents(cal, rel, xy)[0, 3], seen[0, 3], atol=0.05)
+
+
+def test_clipped_extents_are_the_extents_of_the_box_hull_cut_by_the_frame() -> None:
+    import cv2
+
+    from service.geometry import road_to_image
+    from service.merge_split import box_extents, clipped_extents
+    from service.synth.camera import SynthCamera
+
+    cal = SynthCamera(width=1280, height=720, height_m=8.0, pitch_deg=20.0, yaw_deg=-8.0, fov_deg=60.0).calibration()
+    rel = np.array(np.meshgrid([-2.25, 2.25], [-0.9, 0.9], [0.0, 1.5], indexing="ij")).reshape(3, -1).T[None]
+    frame = np.array([[0, 0], [1279, 0], [1279, 719], [0, 719]], np.float32)
+    # In view; cut by the bottom (by a third, and more); by the left edge; by the bottom-left corner.
+    for x, y in [(20.0, 0.0), (10.5, 0.0), (8.0, 2.0), (20.0, -7.0), (9.0, -6.0)]:
+        got = clipped_extents(cal, rel, np.array([[x, y]]), (1280, 720))[0]
+        # The reference: OpenCV's clipping of the projected hull to the frame.
+        hull = cv2.convexHull(road_to_image(cal, rel[0] + [x, y, 0.0]).astype(np.float32)).reshape(-1, 2)
+        _, inside = cv2.intersectConvexConvex(hull, frame)
+        seen = inside.reshape(-1, 2)
+        assert np.allclose(got, np.concatenate([seen.min(axis=0), seen.max(axis=0)]), atol=0.05), (x, y)
+    in_view = np.array([[20.0, 0.0]])
+    assert np.array_equal(clipped_extents(cal, rel, in_view, (1280, 720)), box_extents(cal, rel, in_view))
+    # A box wholly outside the frame has no extents.
+    assert np.isnan(clipped_extents(cal, rel, np.array([[20.0, 60.0]]), (1280, 720))).all()

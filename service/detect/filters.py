@@ -108,13 +108,21 @@ def in_region_mask(
     return frac >= min_inside
 
 
-def fully_visible_mask(boxes: np.ndarray, frame_size: tuple[int, int], margin: float = 2.0) -> np.ndarray:
-    """(N,) bool: the box keeps `margin` pixels from every border of a (width, height) frame."""
+def border_sides(boxes: np.ndarray, frame_size: tuple[int, int], margin: float = 2.0) -> np.ndarray:
+    """(N,4) bool: which sides (x1, y1, x2, y2) of each box lie within `margin` pixels of (or past) the
+    border of a (width, height) frame: there the frame, not the vehicle, made the box's side."""
     b = _check_boxes(boxes)
     if len(frame_size) != 2 or min(frame_size) <= 0:
         raise FilterError(f"frame_size must be (width, height) in pixels, got {frame_size}")
     W, H = frame_size
-    return (b[:, 0] >= margin) & (b[:, 1] >= margin) & (b[:, 2] <= W - 1 - margin) & (b[:, 3] <= H - 1 - margin)
+    return np.stack(
+        [b[:, 0] < margin, b[:, 1] < margin, b[:, 2] > W - 1 - margin, b[:, 3] > H - 1 - margin], axis=1
+    ).reshape(-1, 4)
+
+
+def fully_visible_mask(boxes: np.ndarray, frame_size: tuple[int, int], margin: float = 2.0) -> np.ndarray:
+    """(N,) bool: the box keeps `margin` pixels from every border of a (width, height) frame."""
+    return ~border_sides(boxes, frame_size, margin).any(axis=1)
 
 
 @dataclass
