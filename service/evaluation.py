@@ -42,6 +42,10 @@ IOU_MIN = 0.5
 CRASH_WINDOW_S = 5.0  # crash alerts within this of a true contact belong to it
 CRASH_SITE_S = 60.0  # crash alerts this soon after a true crash, about no true crash, are at its site
 STOPPED_LATENCY_S = 5.0
+# A crash is in view when the camera saw both vehicles whole (fully visible) in the second before contact
+# (a vehicle never seen whole has no measured course to predict from); a stopped vehicle, when any part
+# of it is in the picture while it stands.  The others no camera can report.
+CRASH_IN_VIEW_S = 1.0
 CRASH_TYPES = ("crash_predicted", "crash_detected")
 # Vehicles whose true speed varies less than this (std over their life) drive at a steady speed.
 STEADY_SPEED_STD_KMH = 1.0
@@ -329,6 +333,7 @@ def score_scene(truth_dir: str | Path, analyze_dir: str | Path) -> SceneScore:
             {
                 "t": col.t,
                 "type": col.type,
+                "in_view": all(seen_during(by_id[v], col.t - CRASH_IN_VIEW_S, col.t) for v in col.vehicles),
                 "predicted": bool(pred),
                 "lead_time_s": (col.t - min(pred)) if pred else None,
                 "detected": bool(det),
@@ -373,8 +378,23 @@ def score_scene(truth_dir: str | Path, analyze_dir: str | Path) -> SceneScore:
                 or np.hypot(a["location_m"][0] - s.location_m[0], a["location_m"][1] - s.location_m[1]) < 6.0
             )
         ]
-        sc.stopped.append({"id": s.id, "reason": s.reason, "latency_s": min(hits) if hits else None})
+        sc.stopped.append(
+            {
+                "id": s.id,
+                "reason": s.reason,
+                "latency_s": min(hits) if hits else None,
+                "in_view": seen_during(by_id[s.id], s.t_stop, np.inf, whole=False),
+            }
+        )
     return sc
+
+
+def seen_during(v: VehicleTruth, t0: float, t1: float, whole: bool = True) -> bool:
+    """Whether true vehicle ``v`` was in view in some frame at a time in [t0, t1): fully visible, or
+    with ``whole`` False, any part of it."""
+    t = np.asarray(v.t)
+    seen = np.asarray(v.fully_visible, dtype=bool) if whole else np.asarray(v.visible_frac) > 0.0
+    return bool(np.any(seen & (t >= t0) & (t < t1)))
 
 
 def truth_conflict(va: VehicleTruth, vb: VehicleTruth, t: float, fps: float, cfg: DangerConfig) -> bool:
@@ -490,6 +510,10 @@ def _signed_stats(values: list[float]) -> dict[str, float | None]:
     return {"mean": float(np.mean(values)), "median": float(np.median(values))}
 
 
+def _reported_in_time(stopped: dict) -> bool:
+    return stopped["latency_s"] is not None and stopped["latency_s"] <= STOPPED_LATENCY_S
+
+
 def summarise(scores: list[SceneScore]) -> dict:
     def cat(name: str) -> list[float]:
         return [x for s in scores for x in getattr(s, name)]
@@ -528,6 +552,8 @@ def summarise(scores: list[SceneScore]) -> dict:
         "distance_abs_across_m": _stats(cat("dist_across_abs")),
         "crashes": len(crashes),
         "crashes_predicted": sum(c["predicted"] for c in crashes),
+        "crashes_in_view": sum(c["in_view"] for c in crashes),
+        "crashes_in_view_predicted": sum(c["predicted"] for c in crashes if c["in_view"]),
         "crashes_detected": sum(c["detected"] for c in crashes),
         "crash_lead_time_s": _stats(leads),
         "min_lead_time_s": min(leads) if leads else None,
@@ -540,9 +566,9 @@ def summarise(scores: list[SceneScore]) -> dict:
         if hours_steady
         else None,
         "stopped_vehicles": len(stopped),
-        "stopped_reported_within_5s": sum(
-            1 for x in stopped if x["latency_s"] is not None and x["latency_s"] <= STOPPED_LATENCY_S
-        ),
+        "stopped_reported_within_5s": sum(1 for x in stopped if _reported_in_time(x)),
+        "stopped_in_view": sum(x["in_view"] for x in stopped),
+        "stopped_in_view_reported_within_5s": sum(1 for x in stopped if x["in_view"] and _reported_in_time(x)),
         "per_scene": [
             {
                 "scene": s.scene,
@@ -639,13 +665,16 @@ def markdown_table(summary: dict) -> str:
     lines += [f"| {a} | {b} | {c} | {d} |" for a, b, c, d in rows]
     lines.append("")
     lines.append(
-        f"Crashes: {s['crashes']}, predicted before contact {s['crashes_predicted']}, "
+        f"Crashes: {s['crashes']}, predicted before contact {s['crashes_predicted']} "
+        f"({s['crashes_in_view_predicted']} of the {s['crashes_in_view']} whose two vehicles were seen whole in "
+        f"the second before contact), "
         f"detected {s['crashes_detected']}; lead time min {_fmt(s['min_lead_time_s'], nd=2)} s, "
         f"mean {_fmt(s['crash_lead_time_s']['mean'], nd=2)} s. "
         f"False crash alerts: {s['false_crash_alerts']} "
         f"({_fmt(s['false_crash_alerts_per_hour_steady'], nd=1)} per camera-hour on crash-free scenes; "
         f"{s['crash_site_alerts']} more at a crash site within {CRASH_SITE_S:g} s of the crash, about no true crash). "
-        f"Stopped vehicles reported within 5 s: {s['stopped_reported_within_5s']}/{s['stopped_vehicles']}. "
+        f"Stopped vehicles reported within 5 s: {s['stopped_reported_within_5s']}/{s['stopped_vehicles']} "
+        f"({s['stopped_in_view_reported_within_5s']} of the {s['stopped_in_view']} in the picture while they stood). "
         f"Id switches: {s['id_switches']}. "
         f"Conflicts: {s['conflicts']}, {s['conflicts_confirmed']} of them between vehicles in conflict in the truth "
         f"(TTC, DRAC or PET past the default thresholds within {CONFLICT_WINDOW_S:g} s). "

@@ -202,3 +202,36 @@ def _far_pair(truth: SceneTruth) -> tuple[VehicleTruth, VehicleTruth, float]:
                 if min(d) > 40.0:
                     return v, w, common[len(common) // 2] / truth.fps
     raise AssertionError("no two vehicles of the scene stay 40 m apart")
+
+
+def test_eval_counts_the_crashes_and_stops_the_camera_could_see() -> None:
+    from service.evaluation import SceneScore, seen_during, summarise
+
+    # Whole in the first frame, a sliver in the second, hidden after.
+    v = VehicleTruth.model_validate(
+        {
+            "id": 1,
+            "class": "car",
+            "kind": "car",
+            "length_m": 4.5,
+            "width_m": 1.8,
+            "height_m": 1.5,
+            "colour_bgr": (0, 0, 0),
+            "frame": [0, 1, 2],
+            "t": [0.0, 0.04, 0.08],
+            "fully_visible": [True, False, False],
+            "visible_frac": [1.0, 0.3, 0.0],
+        }
+    )
+    assert seen_during(v, 0.0, 0.04) and not seen_during(v, 0.04, 1.0)
+    assert seen_during(v, 0.04, 1.0, whole=False) and not seen_during(v, 0.08, 1.0, whole=False)
+
+    crash = {"t": 1.0, "type": "rear_end", "predicted": False, "lead_time_s": None, "detected": True}
+    stop = {"id": 1, "reason": "crash", "latency_s": 2.0}
+    sc = SceneScore(scene="x", duration_s=10.0)
+    sc.crashes = [{**crash, "in_view": True, "predicted": True, "lead_time_s": 0.6}, {**crash, "in_view": False}]
+    sc.stopped = [{**stop, "in_view": True}, {**stop, "in_view": True, "latency_s": None}, {**stop, "in_view": False}]
+    s = summarise([sc])
+    assert (s["crashes"], s["crashes_in_view"], s["crashes_in_view_predicted"]) == (2, 1, 1)
+    assert (s["stopped_vehicles"], s["stopped_in_view"], s["stopped_in_view_reported_within_5s"]) == (3, 2, 1)
+    assert s["stopped_reported_within_5s"] == 2
