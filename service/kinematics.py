@@ -548,6 +548,10 @@ class RoadKinematics:
         """Times (N,) of the last fix of each of the known vehicles ``ids``."""
         return self._t[self._lookup(self._check_ids(ids))].copy()
 
+    def fix_counts(self, ids: np.ndarray | Sequence[int]) -> np.ndarray:
+        """Fixes (N,) each of the known vehicles ``ids`` has had (its state's ``n_obs``)."""
+        return self._n[self._lookup(self._check_ids(ids))].copy()
+
     @property
     def last_ids(self) -> np.ndarray:
         """Ids passed to the most recent ``update``."""

@@ -494,10 +494,9 @@ class CameraPipeline:
         if not new or not known.size:
             return
         seen = {tr.id for tr in tracks if tr.time_since_update == 0}
-        st = self.kinematics.state(known)
         lost = known[
-            (t - st.t <= cfg.relink_gap_s)
-            & (st.n_obs >= cfg.min_report_obs)
+            (t - self.kinematics.last_seen(known) <= cfg.relink_gap_s)
+            & (self.kinematics.fix_counts(known) >= cfg.min_report_obs)
             & np.array([i not in seen and i not in measured for i in known.tolist()], dtype=bool)
         ]
         if not lost.size:

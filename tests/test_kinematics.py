@@ -266,6 +266,8 @@ def test_advance_moves_the_clock_without_fixes(model: str) -> None:
     b.update([9], 0.4, [[80.0, 0.0]])  # another vehicle moves b's clock on
     assert a.clock == b.clock == 0.4
     np.testing.assert_allclose(a.last_seen([1]), [0.16])  # (no fix: the clock moved, the vehicle's fix did not)
+    assert a.fix_counts([2, 1]).tolist() == a.state([2, 1]).n_obs.tolist() == [5, 5]
+    assert b.fix_counts([9, 1]).tolist() == [1, 5]
     (ma, ca), (mb, cb) = a.predict([0.0, 0.5], [1, 2]), b.predict([0.0, 0.5], [1, 2])
     np.testing.assert_allclose(ma, mb)
     np.testing.assert_allclose(ca, cb)
