@@ -76,4 +76,8 @@ def test_a_car_that_breaks_down_at_the_frames_edge_is_reported_stopped(edge_stop
     (alert,) = stopped_alerts(PipelineConfig(), tmp_path / "cut")
     assert 0.0 <= alert["t"] - stop["t_stop"] <= 5.0
     assert np.hypot(*(np.asarray(alert["location_m"]) - stop["location_m"])) < 1.0
+    # system.json holds the frames where a car was whole in view: this one's end before it stands, cut.
+    cars = json.loads((tmp_path / "cut" / "system.json").read_text())["cars"]
+    (car,) = [c for c in cars if c["id"] == alert["vehicles"][0]]
+    assert car["frames"] and max(car["frames"]) / truth["fps"] < stop["t_stop"]
     assert stopped_alerts(PipelineConfig(measure_cut=False), tmp_path / "plain") == []
