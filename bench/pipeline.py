@@ -178,13 +178,21 @@ _HEAD = "| track | kinematics | danger+events | total | worst frame | startup |"
 
 
 def compare(calibration: Path, baseline: Path, reps: int, counts: tuple[int, ...] = (10, 30, 100)) -> None:
-    """Median per-frame costs of ``baseline`` and of this checkout, runs alternated."""
+    """Median per-frame costs of ``baseline`` and of this checkout, runs alternated.
+
+    Which of the two runs first alternates too, so that neither always gets the second slot of a
+    back-to-back pair: with the order fixed, three comparisons of identical per-frame code read the
+    second run 20-35 % slower, whichever code it was (the shared 2-core VM's noise is of that size).
+    """
     here = Path(__file__).resolve().parents[1]
     runs: dict[tuple[str, int], list[dict[str, float]]] = {}
+    pair = (("before", baseline), ("after", here))
+    k = 0
     for _ in range(reps):
         for n in counts:
-            for tag, root in (("before", baseline), ("after", here)):
+            for tag, root in pair if k % 2 == 0 else pair[::-1]:
                 runs.setdefault((tag, n), []).append(_cost_in(root, calibration, n))
+            k += 1
     print(f"per-frame cost (ms, median of {reps} alternated runs): before = {baseline}, after = {here}")
     print("| vehicles | run " + _HEAD)
     print("|---" * (2 + len(_KEYS)) + "|")
