@@ -187,12 +187,10 @@ def compare(calibration: Path, baseline: Path, reps: int, counts: tuple[int, ...
     here = Path(__file__).resolve().parents[1]
     runs: dict[tuple[str, int], list[dict[str, float]]] = {}
     pair = (("before", baseline), ("after", here))
-    k = 0
-    for _ in range(reps):
-        for n in counts:
-            for tag, root in pair if k % 2 == 0 else pair[::-1]:
+    for r in range(reps):
+        for i, n in enumerate(counts):
+            for tag, root in pair if (r + i) % 2 == 0 else pair[::-1]:
                 runs.setdefault((tag, n), []).append(_cost_in(root, calibration, n))
-            k += 1
     print(f"per-frame cost (ms, median of {reps} alternated runs): before = {baseline}, after = {here}")
     print("| vehicles | run " + _HEAD)
     print("|---" * (2 + len(_KEYS)) + "|")

@@ -2,6 +2,8 @@
 
 from __future__ import annotations
 
+from pathlib import Path
+
 import numpy as np
 
 import bench.pipeline as bp
@@ -28,3 +30,24 @@ def test_per_frame_cost_times_a_steady_flow_with_new_tracks(monkeypatch) -> None
     # 8 vehicles on 4 lanes of a 50 m stretch at 22-28 m/s go round at least once before the timed frames:
     # each comes back as a new vehicle, so the tracker has reported more tracks than there are vehicles.
     assert len(ids) > 8
+
+
+def test_compare_alternates_which_checkout_runs_first(monkeypatch, capsys, tmp_path) -> None:
+    order: list[tuple[Path, int]] = []
+
+    def cost_in(root: Path, calibration: Path, n: int) -> dict[str, float]:
+        order.append((root, n))
+        return dict.fromkeys(("track", "kinematics", "danger", "total", "worst", "startup"), float(len(order)))
+
+    monkeypatch.setattr(bp, "_cost_in", cost_in)
+    here = Path(bp.__file__).resolve().parents[1]
+    bp.compare(tmp_path / "cal.json", tmp_path, reps=2, counts=(10, 30))
+    # Each vehicle count's pair of runs starts with the other checkout from one repetition to the next.
+    assert order == [(tmp_path, 10), (here, 10), (here, 30), (tmp_path, 30)] + [
+        (here, 10),
+        (tmp_path, 10),
+        (tmp_path, 30),
+        (here, 30),
+    ]
+    out = capsys.readouterr().out
+    assert "| 10 | before |" in out and "| 30 | after |" in out
