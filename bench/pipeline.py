@@ -182,7 +182,8 @@ def compare(calibration: Path, baseline: Path, reps: int, counts: tuple[int, ...
 
     Which of the two runs first alternates too, so that neither always gets the second slot of a
     back-to-back pair: with the order fixed, three comparisons of identical per-frame code read the
-    second run 20-35 % slower, whichever code it was (the shared 2-core VM's noise is of that size).
+    second run 13-50 % slower at 10 and 30 vehicles, whichever code it was (the shared 2-core VM's
+    noise is of that size).
     """
     here = Path(__file__).resolve().parents[1]
     runs: dict[tuple[str, int], list[dict[str, float]]] = {}
