@@ -4,7 +4,7 @@ danger -> events (DESIGN.md "Pipeline").  No I/O here: frames in, states and ale
 from __future__ import annotations
 
 import time
-from collections.abc import Sequence
+from collections.abc import Collection, Sequence
 from dataclasses import dataclass, field
 
 import numpy as np
@@ -19,7 +19,7 @@ from service.detect.filters import FilterConfig, border_sides, boxes_of, filter_
 from service.events import EventEngine
 from service.geometry import image_to_road, road_to_image
 from service.kinematics import KinematicsConfig, RoadKinematics, road_noise_std
-from service.merge_split import MergeConfig, box_extents, shift_fit, split_merged
+from service.merge_split import MergeConfig, box_extents, shift_fit, side_tolerance, split_merged
 from service.safety import VehicleBatch, batch_from_state
 from service.schemas import Alert, FrameState, VehicleState
 from service.tracking import Tracker, TrackerConfig
@@ -105,6 +105,15 @@ class PipelineConfig:
     # camera contradicts the estimate and the vehicle is left out until it is measured again.
     # None: always reported.
     coast_box_margin: float | None = 1.0
+
+
+def _matched(tracks: list[Track], parts: Collection[int]) -> list[Track]:
+    """The tracks matched this frame to a detection that is not a merged blob's part (indices ``parts``)."""
+    return [
+        tr
+        for tr in tracks
+        if tr.time_since_update == 0 and tr.extra.get("det_index") is not None and tr.extra["det_index"] not in parts
+    ]
 
 
 def _retag(tracks: list[Track], old: int, new: int) -> None:
@@ -297,11 +306,8 @@ class CameraPipeline:
             return {}
         todo = [
             tr
-            for tr in tracks
-            if tr.time_since_update == 0
-            and tr.extra.get("det_index") is not None
-            and not fully_visible[tr.extra["det_index"]]
-            and tr.extra["det_index"] not in parts
+            for tr in _matched(tracks, parts)
+            if not fully_visible[tr.extra["det_index"]]
             and tr.id in self.kinematics
             and (rec := self.records.get(tr.id)) is not None
             and rec.box3d is not None
@@ -318,8 +324,7 @@ class CameraPipeline:
         xy, cov = shift_fit(self.cal, rel, centres, obs, ~cut, 2.0 * cfg.measurement_px, frame_size=self._frame_size)
         fit = box_extents(self.cal, rel, xy)
         w, h = self._frame_size
-        size = np.stack([fit[:, 2] - fit[:, 0], fit[:, 3] - fit[:, 1]] * 2, axis=1)
-        tol = np.maximum(cfg.merge.side_tol * size, cfg.merge.side_tol_px)
+        tol = side_tolerance(fit, cfg.merge.side_tol, cfg.merge.side_tol_px)
         # On a cut side the whole box must reach the border (to the tolerance of a side fit): how far
         # each fitted side stays inside the frame, in pixels.
         inside = (fit - np.array([margin, margin, w - 1 - margin, h - 1 - margin])) * np.array([1, 1, -1, -1])
@@ -366,15 +371,7 @@ class CameraPipeline:
 
         Parts of merged blobs (detection indices ``parts``) are measured by `_measure_parts`.
         """
-        todo = [
-            tr
-            for tr in tracks
-            if tr.time_since_update == 0
-            and tr.contour is not None
-            and tr.extra.get("det_index") is not None
-            and fully_visible[tr.extra["det_index"]]
-            and tr.extra["det_index"] not in parts
-        ]
+        todo = [tr for tr in _matched(tracks, parts) if tr.contour is not None and fully_visible[tr.extra["det_index"]]]
         for rec in self.records.values():
             rec.measured = rec.cut = False
         if not todo:

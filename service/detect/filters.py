@@ -115,9 +115,7 @@ def border_sides(boxes: np.ndarray, frame_size: tuple[int, int], margin: float =
     if len(frame_size) != 2 or min(frame_size) <= 0:
         raise FilterError(f"frame_size must be (width, height) in pixels, got {frame_size}")
     W, H = frame_size
-    return np.stack(
-        [b[:, 0] < margin, b[:, 1] < margin, b[:, 2] > W - 1 - margin, b[:, 3] > H - 1 - margin], axis=1
-    ).reshape(-1, 4)
+    return np.stack([b[:, 0] < margin, b[:, 1] < margin, b[:, 2] > W - 1 - margin, b[:, 3] > H - 1 - margin], axis=1)
 
 
 def fully_visible_mask(boxes: np.ndarray, frame_size: tuple[int, int], margin: float = 2.0) -> np.ndarray:
