@@ -1,13 +1,14 @@
 """Pipeline speed: `analyze` frames per second on a 1080p scene against decoding alone (same run),
 and the per-frame cost of tracking + kinematics + danger for 10, 30 and 100 vehicles.
 
-    python bench/pipeline.py [--video V --calibration C] [--frames N]
+    python bench/pipeline.py [--video V --calibration C] [--frames N] [--reps 3]
     python -m bench.pipeline --per-frame-only [--baseline OLD_CHECKOUT] [--reps 3]
 
 Without --video it renders a 20 s 1080p `steady` scene first (cached in /tmp).  --per-frame-only
 skips the video timings; --baseline DIR (e.g. ``git archive HEAD~1 | tar -x -C DIR``) times this file's workload on that
 checkout's `service` in a subprocess, alternating with this one's, and prints medians over --reps
-runs of each, so that both meet the same traffic and the same machine load.
+runs of each, so that both meet the same traffic and the same machine load.  The per-frame table is
+the median of --reps rounds over the vehicle counts, with the lowest and highest total beside it.
 Targets: analyze/decode ratio >= 0.5, analyze >= 25 fps, tracking+kinematics+danger < 5 ms at 30.
 """
 
@@ -201,12 +202,24 @@ def compare(calibration: Path, baseline: Path, reps: int, counts: tuple[int, ...
             print(f"| {n} | {tag} | " + " | ".join(f"{med[k]:.2f}" for k in _KEYS) + " |")
 
 
-def _print_costs(cal: Calibration) -> None:
-    print("| vehicles " + _HEAD)
-    print("|---" * (1 + len(_KEYS)) + "|")
-    for n in (10, 30, 100):
-        c = per_frame_cost(cal, n)
-        print(f"| {n} | " + " | ".join(f"{c[k]:.2f}" for k in _KEYS) + " |")
+def _print_costs(cal: Calibration, reps: int, counts: tuple[int, ...] = (10, 30, 100)) -> None:
+    """Medians of ``reps`` rounds over all vehicle counts, and the spread of the totals.
+
+    Rounds, not a count's runs back to back: this VM's noise comes in bursts of seconds, and a burst
+    then slows one run of several counts rather than every run of one count.
+    """
+    runs: dict[int, list[dict[str, float]]] = {n: [] for n in counts}
+    for _ in range(reps):
+        for n in counts:
+            runs[n].append(per_frame_cost(cal, n))
+    print(f"(ms; medians of {reps} rounds over the vehicle counts; the totals' lowest and highest beside them)")
+    print("| vehicles " + _HEAD + " total, low-high |")
+    print("|---" * (2 + len(_KEYS)) + "|")
+    for n in counts:
+        med = {k: float(np.median([r[k] for r in runs[n]])) for k in _KEYS}
+        totals = [r["total"] for r in runs[n]]
+        cells = " | ".join(f"{med[k]:.2f}" for k in _KEYS)
+        print(f"| {n} | {cells} | {min(totals):.2f}-{max(totals):.2f} |")
 
 
 def main() -> None:
@@ -216,8 +229,10 @@ def main() -> None:
     ap.add_argument("--frames", type=int, default=300)
     ap.add_argument("--per-frame-only", action="store_true", help="skip the video timings")
     ap.add_argument("--baseline", type=Path, help="an older checkout to compare the per-frame costs with")
-    ap.add_argument("--reps", type=int, default=3)
+    ap.add_argument("--reps", type=int, default=3, help="rounds of the per-frame costs (medians printed)")
     args = ap.parse_args()
+    if args.reps < 1:
+        ap.error(f"--reps must be at least 1, got {args.reps}")
     if args.baseline is not None and not (args.baseline / "service" / "danger_map.py").exists():
         ap.error(f"--baseline {args.baseline}: expected a crashcast checkout (with service/danger_map.py)")
     if args.video is None:
@@ -234,7 +249,7 @@ def main() -> None:
         compare(args.calibration, args.baseline, args.reps)
         return
     if args.per_frame_only:
-        _print_costs(cal)
+        _print_costs(cal, args.reps)
         return
     dec = decode_fps(args.video, args.frames)
     ana, stages = analyze_fps(args.video, cal, args.frames)
@@ -245,7 +260,7 @@ def main() -> None:
     print(f"analyze:       {ana:7.1f} fps   ratio analyze/decode = {ana / dec_mean:.2f} (target >= 0.5)")
     print("analyze ms per frame by stage: " + ", ".join(f"{k} {v:.2f}" for k, v in stages.items()))
     print("\nper-frame cost of tracking + kinematics + danger (ms):")
-    _print_costs(cal)
+    _print_costs(cal, args.reps)
 
 
 if __name__ == "__main__":

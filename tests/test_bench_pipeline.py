@@ -51,3 +51,20 @@ def test_compare_alternates_which_checkout_runs_first(monkeypatch, capsys, tmp_p
     ]
     out = capsys.readouterr().out
     assert "| 10 | before |" in out and "| 30 | after |" in out
+
+
+def test_the_per_frame_table_is_the_median_of_rounds_over_the_counts(monkeypatch, capsys) -> None:
+    order: list[int] = []
+    totals = {10: [3.0, 9.0, 4.0], 30: [5.0, 4.0, 20.0]}  # a burst of noise slows one run of each
+
+    def cost(cal, n: int) -> dict[str, float]:
+        order.append(n)
+        t = totals[n][sum(1 for m in order if m == n) - 1]
+        return {"track": t / 4, "kinematics": t / 4, "danger": t / 2, "total": t, "worst": 2 * t, "startup": t}
+
+    monkeypatch.setattr(bp, "per_frame_cost", cost)
+    bp._print_costs(None, reps=3, counts=(10, 30))
+    assert order == [10, 30, 10, 30, 10, 30]  # rounds over the counts, not a count's runs back to back
+    rows = {line.split("|")[1].strip(): line for line in capsys.readouterr().out.splitlines() if line.startswith("| ")}
+    assert "| 4.00 | 8.00 | 4.00 | 3.00-9.00 |" in rows["10"]  # medians: total, worst, startup; the spread
+    assert "| 5.00 | 10.00 | 5.00 | 4.00-20.00 |" in rows["30"]
