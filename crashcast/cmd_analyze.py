@@ -36,6 +36,7 @@ def analyze(
     from service.analyze import analyze_video, load_roi
     from service.danger_config import DangerConfig
     from service.detect.base import DetectorError, make_detector
+    from service.output_folder import OutputFolderError
     from service.pipeline import PipelineConfig
 
     def fail(msg: str) -> None:
@@ -79,17 +80,20 @@ def analyze(
     config = PipelineConfig(roi=roi_pts, danger=danger)
 
     total = info.frames if max_frames is None else min(max_frames, info.frames or max_frames)
-    if quiet:
-        summary = analyze_video(video, cal, det, out, config, annotated, max_frames)
-    else:
-        with typer.progressbar(length=max(total, 1), label=f"analyze {video.name}", file=None) as bar:
-            last = [0]
+    try:
+        if quiet:
+            summary = analyze_video(video, cal, det, out, config, annotated, max_frames)
+        else:
+            with typer.progressbar(length=max(total, 1), label=f"analyze {video.name}", file=None) as bar:
+                last = [0]
 
-            def progress(done: int, _total: int) -> None:
-                bar.update(done - last[0])
-                last[0] = done
+                def progress(done: int, _total: int) -> None:
+                    bar.update(done - last[0])
+                    last[0] = done
 
-            summary = analyze_video(video, cal, det, out, config, annotated, max_frames, progress)
+                summary = analyze_video(video, cal, det, out, config, annotated, max_frames, progress)
+    except OutputFolderError as err:
+        fail(str(err))
     typer.echo(
         json.dumps(
             {

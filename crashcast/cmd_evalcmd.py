@@ -21,9 +21,12 @@ def eval_command(
     """Score analyze output against exact truth: recall, precision, distance, speed, prediction,
     crash detection rate and lead time, false alarms per hour, stopped-vehicle latency."""
     from service.evaluation import markdown_table, plots, scene_pairs, score_scene, summarise
+    from service.output_folder import output_folder
 
     try:
         pairs = scene_pairs(truth_dir, analyze_dir)
+        if plots_dir is not None:
+            output_folder(plots_dir, "the plots")  # before the scoring, not after it
         scores = [score_scene(t, a) for t, a in pairs]
     except (ValueError, OSError) as err:
         typer.echo(f"error: {err}", err=True)

@@ -22,11 +22,25 @@ import numpy as np
 from service.annotate import annotate_frame
 from service.calibration import Calibration
 from service.detect.base import Detector
+from service.output_folder import OutputFolderError, output_folder
 from service.pipeline import STAGES, CameraPipeline, PipelineConfig
 from service.types import Detection
 from service.video import frames, in_thread
 
 ProgressFn = Callable[[int, int], None]
+
+
+def _annotated_writer(path: str | Path, fps: float, size: tuple[int, int]) -> cv2.VideoWriter:
+    """An open MPEG-4 writer of frames ``size`` (width, height) at ``path``, or OutputFolderError."""
+    p = Path(path)
+    output_folder(p.parent, f"the annotated video {p.name}")
+    writer = cv2.VideoWriter(str(p), cv2.VideoWriter_fourcc(*"mp4v"), fps, size)
+    if not writer.isOpened():
+        raise OutputFolderError(
+            f"cannot write the annotated video {p}: OpenCV could not open it for writing "
+            "(expected a writable path ending in .mp4, not a folder)"
+        )
+    return writer
 
 
 @dataclass
@@ -82,17 +96,23 @@ def analyze_video(
     those of the plain loop (``overlap=False``); the per-stage times in timing.json are then work per
     frame of stages that run side by side, and add up to more than the wall time per frame.
     """
-    out = Path(out_dir)
-    out.mkdir(parents=True, exist_ok=True)
+    out = output_folder(out_dir)
     prepare = getattr(detector, "prepare", None) if overlap else None
     info, decoded = frames(video, max_frames, prepare=prepare if callable(prepare) else None)
+    writer: cv2.VideoWriter | None = None
+    if annotated is not None and info.width > 0 and info.height > 0:
+        # Opened before any work: a path that cannot be written fails at once, not after the whole video.
+        try:
+            writer = _annotated_writer(annotated, info.fps, (info.width, info.height))
+        except OutputFolderError:
+            decoded.close()
+            raise
     total = info.frames if max_frames is None else min(max_frames, info.frames or max_frames)
     handed = _HandedDetections()
     pipeline = CameraPipeline(cal, handed if overlap else detector, config)
     stream = in_thread(_detected(detector, decoded), prefetch=4, name="detect") if overlap else decoded
     cars: dict[int, CarTrack] = {}
     stage_ms = dict.fromkeys(("decode", *STAGES, "write"), 0.0)
-    writer: cv2.VideoWriter | None = None
     n = n_alerts = 0
     t_start = time.perf_counter()
     with (
@@ -124,11 +144,8 @@ def analyze_video(
                 car.pos_y.append(float(rec.contact_px[1]))
                 car.speeds_kmh.append(v.speed_kmh)
             if annotated is not None:
-                if writer is None:
-                    Path(annotated).parent.mkdir(parents=True, exist_ok=True)
-                    writer = cv2.VideoWriter(
-                        str(annotated), cv2.VideoWriter_fourcc(*"mp4v"), info.fps, (frame.shape[1], frame.shape[0])
-                    )
+                if writer is None:  # (a container that did not give the frame size)
+                    writer = _annotated_writer(annotated, info.fps, (frame.shape[1], frame.shape[0]))
                 writer.write(annotate_frame(frame, cal, res, res.alerts))
             stage_ms["write"] += (time.perf_counter() - t0) * 1e3
             n += 1

@@ -110,8 +110,34 @@ def _format_errors(err: ValidationError) -> str:
     return "; ".join(parts)
 
 
+def _check_fits(declared: Size | None, pp: np.ndarray, image_size: tuple[int, int] | None) -> None:
+    """A calibration made for other images than the camera's (``image_size``, its frames) measures nothing right.
+
+    Refused: a declared ``image_size`` that differs, and a principal point outside the frame (a traffic
+    camera's lies near the centre: outside, the calibration is another resolution's or another camera's).
+    """
+    if image_size is None:
+        return
+    w, h = int(image_size[0]), int(image_size[1])
+    if declared is not None and (int(declared[0]), int(declared[1])) != (w, h):
+        raise CalibrationError(
+            f"the calibration is for {int(declared[0])}x{int(declared[1])} images but the frames are {w}x{h}; "
+            "expected a calibration made on this camera's frames at their resolution"
+        )
+    if not (0.0 <= pp[0] <= w and 0.0 <= pp[1] <= h):
+        raise CalibrationError(
+            f"the principal point ({pp[0]:g}, {pp[1]:g}) lies outside the {w}x{h} frame; "
+            "expected a calibration made on this camera's frames at their resolution (is it another image size's?)"
+        )
+
+
 def calibration_from_dict(data: Any, image_size: tuple[int, int] | None = None) -> Calibration:
-    """Parse either calibration form; every problem is a `CalibrationError` naming it."""
+    """Parse either calibration form; every problem is a `CalibrationError` naming it.
+
+    ``image_size`` (width, height) is that of the frames the calibration will measure, when known: it
+    gives the principal point where the calibration has none, and a calibration that does not fit
+    those frames is refused (`_check_fits`).
+    """
     if not isinstance(data, dict):
         raise CalibrationError(
             f"calibration must be a JSON object, got {type(data).__name__}; expected "
@@ -123,11 +149,13 @@ def calibration_from_dict(data: Any, image_size: tuple[int, int] | None = None) 
             if lg.reference is None and lg.scale is None:
                 raise CalibrationError("line-group calibration needs a 'reference' {points, distance_m} or a 'scale'")
             pp = _principal_point(lg.pp, lg.image_size, image_size)
+            _check_fits(lg.image_size, pp, image_size)
             ref = None if lg.reference is None else (np.asarray(lg.reference.points), lg.reference.distance_m)
             return calibrate_from_lines(np.asarray(lg.lines_u), np.asarray(lg.lines_v), pp, ref, lg.scale)
         if "vp1" in data or "vp2" in data:
             vp = VanishingPointCalibration.model_validate(data)
             pp = _principal_point(vp.pp, vp.image_size, image_size)
+            _check_fits(vp.image_size, pp, image_size)
             return Calibration(np.asarray(vp.vp1), np.asarray(vp.vp2), pp, vp.scale)
     except ValidationError as err:
         raise CalibrationError(f"invalid calibration: {_format_errors(err)}") from None

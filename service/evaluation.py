@@ -25,6 +25,7 @@ from service.calibration_file import load_calibration
 from service.danger_config import DangerConfig
 from service.gaps import quads_touch
 from service.geometry import road_distance, road_to_image
+from service.output_folder import output_folder
 from service.safety import VehicleBatch, pair_measures
 from service.synth.truth import SceneTruth, VehicleTruth, load_truth
 
@@ -715,8 +716,7 @@ def plots(scores: list[SceneScore], out_dir: str | Path) -> list[Path]:
     matplotlib.use("Agg")
     import matplotlib.pyplot as plt
 
-    out = Path(out_dir)
-    out.mkdir(parents=True, exist_ok=True)
+    out = output_folder(out_dir, "the plots")
     paths = []
     err = [x for s in scores for x in s.speed_err]
     fig, ax = plt.subplots(figsize=(6, 4))

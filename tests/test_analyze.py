@@ -7,6 +7,7 @@ import subprocess
 import sys
 from pathlib import Path
 
+import cv2
 import numpy as np
 import pytest
 
@@ -97,6 +98,45 @@ def test_analyze_rejects_bad_input_clearly(tmp_path: Path, rear_end: tuple[Path,
     assert res.returncode == 2 and "--model" in res.stderr
     res = analyze(scene / "video.mp4", scene / "calibration.json", "--roi", "[[1,2]]")
     assert res.returncode == 2 and "polygon" in res.stderr
+    # a calibration made on other frames than the video's (960x540): declared, or by its principal point
+    other = json.loads((scene / "calibration.json").read_text())
+    bad_cal.write_text(json.dumps({**other, "image_size": [1920, 1080]}))
+    res = analyze(scene / "video.mp4", bad_cal)
+    assert res.returncode == 2 and "is for 1920x1080 images but the frames are 960x540" in res.stderr
+    bad_cal.write_text(json.dumps({**other, "pp": [1500.0, 800.0]}))
+    res = analyze(scene / "video.mp4", bad_cal)
+    assert res.returncode == 2 and "lies outside the 960x540 frame" in res.stderr
+
+
+def test_analyze_refuses_outputs_it_cannot_write_before_any_work(tmp_path: Path, rear_end: tuple[Path, Path]) -> None:
+    """An output folder or annotated video that cannot be written is an error at once (exit 2, no traceback),
+    not a traceback after decoding, nor a run that reports success without the asked-for video."""
+    scene, _ = rear_end
+    blocker = tmp_path / "a_file"
+    blocker.write_text("not a folder")
+
+    def analyze(*extra: str):
+        return _cli("analyze", str(scene / "video.mp4"), "-c", str(scene / "lines.json"), "-q", *extra)
+
+    for out in (blocker, blocker / "sub"):
+        res = analyze("-o", str(out))
+        assert res.returncode == 2, res.stderr
+        assert f"cannot write the outputs into {out}" in res.stderr and f"{blocker} is a file" in res.stderr
+        assert "Traceback" not in res.stderr
+    out = tmp_path / "out"
+    res = analyze("-o", str(out), "--annotated", str(blocker / "ann.mp4"))
+    assert res.returncode == 2 and "cannot write the annotated video" in res.stderr and "is a file" in res.stderr
+    res = analyze("-o", str(out), "--annotated", str(tmp_path))  # a folder, not a video file
+    assert res.returncode == 2 and "OpenCV could not open it" in res.stderr
+    assert not (out / "states.jsonl").exists()  # refused before the first frame
+    assert blocker.read_text() == "not a folder"
+    # and where it can be written, the annotated video is there, with the outputs
+    res = analyze("-o", str(out), "--annotated", str(out / "deep" / "ann.mp4"), "--max-frames", "5")
+    assert res.returncode == 0, res.stderr
+    cap = cv2.VideoCapture(str(out / "deep" / "ann.mp4"))
+    assert int(cap.get(cv2.CAP_PROP_FRAME_COUNT)) == 5
+    cap.release()
+    assert len((out / "states.jsonl").read_text().splitlines()) == 5
 
 
 def test_eval_refuses_an_analysis_of_another_video(tmp_path: Path, rear_end: tuple[Path, Path]) -> None:

@@ -167,6 +167,18 @@ def test_impossible_calibration_is_422_and_changes_nothing(client: httpx.Client,
     assert snapshot(client, "c1") == before
 
 
+def test_a_calibration_for_another_frame_size_is_422_and_changes_nothing(client: httpx.Client, store: Store) -> None:
+    client.put("/cameras/c1", json=CAMERA)
+    store.put_frame_jpeg("c1", jpeg(480, 270))  # the camera streams 480x270; VP was made on 1280x720
+    before = snapshot(client, "c1")
+    r = client.put("/cameras/c1/calibration", json=VP)
+    assert r.status_code == 422, r.text
+    assert "principal point (640, 360) lies outside the 480x270 frame" in r.json()["detail"]
+    r = client.put("/cameras/c1/calibration", json={**VP, "image_size": [1280, 720]})
+    assert r.status_code == 422 and "is for 1280x720 images but the frames are 480x270" in r.json()["detail"]
+    assert snapshot(client, "c1") == before
+
+
 def test_impossible_calibration_inside_camera_config(client: httpx.Client) -> None:
     r = client.put("/cameras/c1", json={**CAMERA, "calibration": {"vp1": [700, -200], "vp2": [3000, 400]}})
     assert r.status_code == 422

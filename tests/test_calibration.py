@@ -188,6 +188,27 @@ def test_bad_vanishing_point_calibrations(doc: object, needle: str) -> None:
     assert needle in str(err.value), str(err.value)
 
 
+def test_a_calibration_for_other_frames_is_refused_where_the_frames_are_known() -> None:
+    """Calibrated on 1080p, measuring a 480x270 stream: every metre would be wrong, so it is refused."""
+    lines = _lines_doc()  # declares 1920x1080
+    vp = {"vp1": [144.737, 34.7794], "vp2": [12183.58, 615.45], "pp": [960.5, 540.5], "scale": 0.02}
+    for doc in (lines, vp):
+        calibration_from_dict(doc)  # the frames unknown: nothing to check against
+        calibration_from_dict(doc, (1920, 1080))
+    with pytest.raises(CalibrationError, match="is for 1920x1080 images but the frames are 480x270"):
+        calibration_from_dict(lines, (480, 270))
+    with pytest.raises(CalibrationError, match=r"principal point \(960.5, 540.5\) lies outside the 480x270 frame"):
+        calibration_from_dict(vp, (480, 270))
+    with pytest.raises(CalibrationError, match="is for 1920x1080 images"):
+        calibration_from_dict({**vp, "image_size": [1920, 1080]}, (1280, 720))  # pp inside, size declared
+    # without pp, the principal point is the declared image's centre, then the frames' own
+    assert calibration_from_dict({**vp, "pp": None, "image_size": [1920, 1080]}, (1920, 1080)).pp.tolist() == [
+        960.0,
+        540.0,
+    ]
+    assert calibration_from_dict({**vp, "pp": None}, (480, 270)).pp.tolist() == [240.0, 135.0]
+
+
 def test_save_and_load_round_trip(tmp_path: Path) -> None:
     cal = calibration_from_dict(_lines_doc())
     path = tmp_path / "cal.json"

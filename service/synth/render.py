@@ -20,6 +20,7 @@ import cv2
 import numpy as np
 
 from service.calibration_file import save_calibration
+from service.output_folder import output_folder
 from service.synth.camera import SynthCamera
 from service.synth.motion import Agent, World
 from service.synth.road import line_groups, render_background
@@ -431,8 +432,7 @@ def _lane_of(world: World, y: float) -> int:
 def render_scene(spec: SceneSpec, out_dir: str | Path, progress: bool = True, write_video: bool = True) -> RenderResult:
     """Simulate and render ``spec``; write video.mp4, calibration.json, lines.json, truth.json."""
     t_start = time.perf_counter()
-    out = Path(out_dir)
-    out.mkdir(parents=True, exist_ok=True)
+    out = output_folder(out_dir, "the scene")
     cam = spec.camera
     world = build_world(spec)
     bg = render_background(cam, spec.road, spec.lighting, spec.seed)

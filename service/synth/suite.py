@@ -13,6 +13,7 @@ import time
 from dataclasses import dataclass
 from pathlib import Path
 
+from service.output_folder import output_folder
 from service.synth.render import render_scene
 from service.synth.scenes import SceneSpec, make_scene
 
@@ -72,8 +73,7 @@ def render_suite(
     progress: bool = True,
 ) -> list[dict]:
     """Render every suite scene into ``out_dir/<name>/``; write ``out_dir/suite.json``."""
-    out = Path(out_dir)
-    out.mkdir(parents=True, exist_ok=True)
+    out = output_folder(out_dir, "the suite")
     names = {e.name for e in SUITE}
     if only:
         unknown = sorted(set(only) - names)
