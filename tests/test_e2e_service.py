@@ -28,6 +28,7 @@ import numpy as np
 import pytest
 import redis
 from _live_sources import MjpegServer
+from _live_sources import W as COUNTER_W
 from _svc import ApiServer, WebhookReceiver, start_api, wait_until
 from websockets.sync.client import ClientConnection, connect
 
@@ -315,8 +316,13 @@ def test_an_http_camera_that_goes_away_comes_back_by_reconnecting(
 ) -> None:
     api = e2e_api.api
     cam = MjpegServer(fps=10).start()
+    # The camera's small frames (64x48) get the scene's calibration scaled to them: the worker refuses
+    # frames a calibration was not made for (a principal point outside them).
+    s = COUNTER_W / SCENE["width"]
+    cal = {k: [v * s for v in scene["calibration"][k]] for k in ("vp1", "vp2", "pp")}
+    cal["scale"] = scene["calibration"]["scale"]
     try:
-        body = {"source": cam.url, "name": "HTTP cam", "location": LOCATION, "calibration": scene["calibration"]}
+        body = {"source": cam.url, "name": "HTTP cam", "location": LOCATION, "calibration": cal}
         assert httpx.put(f"{api}/cameras/http-cam", json=body).status_code == 201
 
         def status() -> dict[str, Any]:

@@ -335,6 +335,23 @@ def test_worker_reports_a_camera_whose_pipeline_cannot_be_built(store: WorkerSto
         th.join(15)
 
 
+def test_worker_refuses_frames_the_calibration_was_not_made_for(store: WorkerStore, tmp_path: Path) -> None:
+    """A stream of 64x48 frames under a calibration whose principal point is (640, 360) (made on 1280x720):
+    the real pipeline measures none of its frames, and the camera's status says why."""
+    video = write_video(tmp_path / "a.avi", 20, 20.0)
+    cal = {"vp1": [700.0, -200.0], "vp2": [-3000.0, 400.0], "pp": [640.0, 360.0], "scale": 0.05}
+    store.put_camera("misfit", CameraConfig(source=str(video), calibration=cal))
+    worker = Worker(store, None, WorkerOptions(worker_id="w-misfit", lease_ttl_s=3.0, status_interval_s=0.2))
+    th = run_in_thread(worker)
+    try:
+        status = wait_for(lambda: (s := store.get_status("misfit")) and s.error and s, 10.0, "an error status")
+        assert "principal point (640, 360) lies outside the 64x48 frame" in status.error, status.error
+        assert status.frames == 0  # no state was published from a frame it cannot measure
+    finally:
+        worker.stop_event.set()
+        th.join(15)
+
+
 def test_counter_processor_reads_the_frame_it_is_given(tmp_path: Path) -> None:
     # The test processor measures the frame itself (its counter), so alerts map to real frames.
     from _live_sources import encode_counter

@@ -13,6 +13,7 @@ from typing import Any
 import numpy as np
 
 from service.calibration import Calibration
+from service.calibration_file import check_fits
 from service.camera_config import CameraConfig
 
 
@@ -26,8 +27,15 @@ class PipelineProcessor:
     def __init__(self, pipeline: Any, calibration: Calibration) -> None:
         self.pipeline = pipeline
         self.calibration = calibration
+        self._fits: tuple[int, int] | None = None  # the frame size the calibration was found to fit
 
     def process(self, frame: np.ndarray, t: float, frame_idx: int) -> Any:
+        size = (int(frame.shape[1]), int(frame.shape[0]))
+        if size != self._fits:
+            # A stream whose resolution is not the calibration's (a substream, a reconfigured camera) would
+            # be measured wrong in every metre: refused, frame by frame, with the reason in the camera status.
+            check_fits(None, self.calibration.pp, size)
+            self._fits = size
         return self.pipeline.process(frame, t, frame_idx)
 
     def annotate(self, frame: np.ndarray, result: Any) -> np.ndarray:
