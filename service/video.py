@@ -1,14 +1,16 @@
 """Reading video files for offline analysis: decoding runs in its own thread (OpenCV releases
 the GIL while decoding) so that it overlaps with the pipeline on a second core; `in_thread` does
-the same for any other per-frame stage."""
+the same for any other per-frame stage.  A frame's time is its container timestamp (`FrameClock`),
+so that a recording with dropped frames or a variable frame rate is measured in true seconds."""
 
 from __future__ import annotations
 
+import math
 import queue
 import threading
 import time
 from collections.abc import Callable, Iterable, Iterator
-from dataclasses import dataclass
+from dataclasses import dataclass, field
 from pathlib import Path
 from typing import Any, TypeVar
 
@@ -47,6 +49,39 @@ def open_video(path: str | Path) -> tuple[cv2.VideoCapture, VideoInfo]:
         frames=int(cap.get(cv2.CAP_PROP_FRAME_COUNT)),
     )
     return cap, info
+
+
+@dataclass
+class FrameClock:
+    """Seconds of each decoded frame from its container timestamp (OpenCV's ``CAP_PROP_POS_MSEC``).
+
+    A recording that dropped frames, or one of variable frame rate, has gaps the frame count does not
+    show, and its container's rate is only an average: frame index / rate would put every frame after a
+    gap at the wrong time and every speed after it off (by the average's error, a fifth for a 25 fps
+    camera that lost one frame in five).  So the time is the timestamp, counted from the first frame's
+    (``index / fps`` there).  Where the timestamp says the same as ``index / fps`` to a millisecond (a
+    constant-rate file, its timestamps rounded to the container's time base) ``index / fps`` is kept,
+    bit for bit; where it is missing (NaN, negative) or does not move forward, the frame is one nominal
+    interval after the previous one.
+    """
+
+    fps: float
+    _origin: float | None = field(default=None, init=False, repr=False)  # container seconds at t = 0
+    _last: float | None = field(default=None, init=False, repr=False)
+
+    def __call__(self, pos_msec: float, index: int) -> float:
+        nominal = index / self.fps
+        t = nominal
+        if math.isfinite(pos_msec) and pos_msec >= 0.0:
+            if self._origin is None:
+                self._origin = pos_msec / 1000.0 - nominal
+            stamped = pos_msec / 1000.0 - self._origin
+            if abs(stamped - nominal) > 1e-3:
+                t = stamped
+        if self._last is not None and not t > self._last:
+            t = self._last + 1.0 / self.fps
+        self._last = t
+        return t
 
 
 _END = object()  # what a producer thread puts after its last item
@@ -111,7 +146,8 @@ def frames(
     prefetch: int = 8,
     prepare: Callable[[np.ndarray], Any] | None = None,
 ) -> tuple[VideoInfo, Iterator]:
-    """(info, iterator of (frame_idx, t, frame, decode_ms, prepared)) with decoding in a background thread.
+    """(info, iterator of (frame_idx, t, frame, decode_ms, prepared)) with decoding in a background thread;
+    ``t`` is the frame's time in seconds from the first frame's (`FrameClock`).
 
     `prepare(frame)`, when given, runs in that thread too, right after decoding (``prepared`` is its
     result, else None): per-frame work that needs no state of the consumer, e.g. a detector's downscaling.
@@ -119,6 +155,7 @@ def frames(
     """
     cap, info = open_video(path)
     limit = max_frames if max_frames is not None else -1
+    clock = FrameClock(info.fps)
 
     def read() -> Iterator[tuple[int, float, np.ndarray, float, Any]]:
         idx = 0
@@ -129,7 +166,8 @@ def frames(
                 if not ok:
                     break
                 ms = (time.perf_counter() - t0) * 1e3
-                yield idx, idx / info.fps, frame, ms, (prepare(frame) if prepare is not None else None)
+                t = clock(float(cap.get(cv2.CAP_PROP_POS_MSEC)), idx)
+                yield idx, t, frame, ms, (prepare(frame) if prepare is not None else None)
                 idx += 1
         finally:
             cap.release()

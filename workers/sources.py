@@ -35,6 +35,7 @@ from urllib.parse import urlparse
 import cv2
 import numpy as np
 
+from service.video import FrameClock
 from workers.backoff import Backoff
 
 log = logging.getLogger(__name__)
@@ -176,6 +177,7 @@ class VideoSource:
         self._last_frame_time: float | None = None
         self._media_fps: float | None = None
         self._media_index = 0  # file frames handed out so far (continues across loops)
+        self._media_clock: FrameClock | None = None  # file frames' times from their timestamps
         self._segment = 0  # loops of a file so far
         # Live timestamps: wall-clock time, but never decreasing (the pipeline's kinematics need
         # that), so it runs on the monotonic clock anchored to the wall clock and follows the wall
@@ -379,10 +381,15 @@ class VideoSource:
         opts = self.options
         self._pass_frames = 0
         fps = None
+        pass_ms = 0.0
         if self.kind == "file":
             fps = cap.get(cv2.CAP_PROP_FPS)
             fps = float(fps) if np.isfinite(fps) and 0 < fps < 1000 else opts.default_fps
             self._media_fps = fps
+            if self._media_clock is None or self._media_clock.fps != fps:
+                self._media_clock = FrameClock(fps)
+            # Each pass (a loop, a re-open) starts where the last ended on the source's one timeline.
+            pass_ms = self._media_index * 1000.0 / fps
         pace_start = time.monotonic()
         pace_k = 0
         last_ok = time.monotonic()
@@ -411,8 +418,9 @@ class VideoSource:
             pace_k += 1
             self._pass_frames += 1
             backoff.reset()
-            if fps is not None:
-                frame = Frame(image, self._media_index, self._media_index / fps, now, self._segment)
+            if fps is not None and self._media_clock is not None:
+                t = self._media_clock(float(cap.get(cv2.CAP_PROP_POS_MSEC)) + pass_ms, self._media_index)
+                frame = Frame(image, self._media_index, t, now, self._segment)
                 self._media_index += 1
             else:
                 frame = Frame(image, self._captured, now, now)
