@@ -6,11 +6,12 @@ import random
 import time
 from pathlib import Path
 
+import numpy as np
 import pytest
 from _live_sources import MjpegServer, RtspServer, decode_counter, write_video
 
 from workers.backoff import Backoff
-from workers.sources import SourceError, SourceOptions, VideoSource, parse_source
+from workers.sources import SourceError, SourceOptions, StreamClock, VideoSource, parse_source
 
 CAMERAS = pytest.mark.parametrize("camera", [MjpegServer, RtspServer], ids=["http-mjpeg", "rtsp"])
 FAST_RETRY = {"backoff_initial_s": 0.05, "backoff_max_s": 0.3, "open_timeout_s": 2.0}
@@ -171,7 +172,10 @@ def test_live_stream_keeps_only_the_newest_frame(camera: type) -> None:
         st = src.status()
     counters = [decode_counter(f.image) for f in got]
     assert counters == sorted(set(counters)) and counters[-1] - counters[0] > len(got)
-    assert all(f.t == f.captured_at for f in got)  # live frames: wall-clock capture time
+    if camera is MjpegServer:
+        assert all(f.t == f.captured_at for f in got)  # no timestamps of its own: wall-clock capture time
+    else:  # RTSP: the stream's own times, on the wall clock's scale
+        assert all(abs(f.t - f.captured_at) < 2.0 for f in got) and [f.t for f in got] == sorted(f.t for f in got)
     assert [f.index for f in got] == sorted(set(f.index for f in got))
     assert st.dropped > 0 and st.frames_captured >= st.frames_delivered + st.dropped
     assert st.frames_captured - (st.frames_delivered + st.dropped) <= 1  # at most one in the slot
@@ -194,6 +198,61 @@ def test_live_stream_that_goes_away_comes_back_by_reconnecting(camera: type) -> 
         assert st.reconnects >= 1 and st.state == "online" and cam.connections >= 2
     finally:
         cam.stop()
+
+
+def test_stream_clock_spaces_a_burst_by_its_stamps_and_never_goes_back() -> None:
+    clock = StreamClock()
+    clock.reset(25.0)
+    t, out = 0.0, []
+    # 20 buffered frames grabbed within 10 ms (stamps 40 ms apart; the first two both say 0), then live ones
+    stamps = [0.0, 0.0] + [40.0 * k for k in range(2, 20)] + [40.0 * k for k in range(20, 30)]
+    grabs = [1000.0 + 0.0005 * k for k in range(20)] + [1000.0 + 0.04 * (k - 19) for k in range(20, 30)]
+    for ms, g in zip(stamps, grabs, strict=True):
+        t = clock(ms, g, t)
+        out.append(t)
+    steps = np.diff(out)
+    assert out[0] == 1000.0 and np.all(steps >= 0.03) and np.all(steps <= 0.05), steps
+    # no stamps at all (NaN): grab times, never closer than the nominal interval
+    clock.reset(25.0)
+    assert clock(float("nan"), 2000.0, t) == 2000.0  # (the grab time: later than the last frame's + 40 ms)
+    assert clock(float("nan"), 2000.001, 2000.0) == pytest.approx(2000.04)
+    # a stream whose clock jumps 1 h ahead: re-anchored on the grab time, time going on
+    clock.reset(25.0)
+    a = clock(0.0, 3000.0, 2000.04)
+    b = clock(40.0, 3000.04, a)
+    c = clock(3_600_000.0, 3000.08, b)
+    assert (a, b) == (3000.0, pytest.approx(3000.04)) and c == pytest.approx(3000.08)
+
+
+def test_rtsp_frames_keep_the_streams_spacing_through_the_opening_burst_and_a_reconnect() -> None:
+    """OpenCV hands over the frames it buffered while opening within milliseconds; their times are the
+    stream's (RTP) ones, 1/25 s apart, not their grab times (then a car 1 m on in 0.5 ms: 7200 km/h)."""
+
+    def take(src: VideoSource, n: int) -> list:
+        out: list = []
+        while len(out) < n:
+            f = src.read(timeout=5.0)
+            assert f is not None, f"got only {len(out)} of {n} frames"
+            out.append(f)
+        return out
+
+    cam = RtspServer(fps=25).start()
+    try:
+        with VideoSource(cam.url, SourceOptions(stall_timeout_s=2.0, **FAST_RETRY)) as src:
+            first = take(src, 30)
+            cam.stop()
+            wait_for(lambda: src.status().failed_opens >= 1, 10.0, "a failed reconnect")
+            cam.start()
+            second = take(src, 30)
+    finally:
+        cam.stop()
+    for run in (first, second):
+        pairs = list(zip(run, run[1:], strict=False))
+        per_frame = [(b.t - a.t) / (b.index - a.index) for a, b in pairs]
+        assert all(0.02 <= dt <= 0.08 for dt in per_frame), per_frame  # the camera's 40 ms, give or take
+        grabbed = [(b.captured_at - a.captured_at) / (b.index - a.index) for a, b in pairs]
+        assert min(grabbed) < 0.01, grabbed  # (the burst was there: frames grabbed milliseconds apart)
+    assert second[0].t > first[-1].t  # and time goes on across the reconnect
 
 
 @CAMERAS

@@ -8,9 +8,12 @@ one-frame slot:
   backlog; every frame replaced before it was taken is dropped and counted;
 - files played as fast as possible hand over every frame (the reader waits for the consumer).
 
-Timestamps stay true: a live frame carries the wall-clock time it was grabbed (kept
-non-decreasing should the system clock be set back), a file frame its media time (frame
-index / frame rate; it keeps increasing across loops).
+Timestamps stay true: an RTSP frame carries the stream's own (RTP) timestamp on the wall clock's
+scale (`StreamClock`): OpenCV hands over the frames it buffered while opening, about 0.85 s of them
+within 13 ms, and their grab times would bunch them (a car 1 m on in 0.5 ms: thousands of km/h).
+Other live frames (HTTP MJPEG has no timestamps of its own) carry the wall-clock time they were
+grabbed.  Both are kept non-decreasing should the system clock be set back.  A file frame carries
+its media time (`service.video.FrameClock`; it keeps increasing across loops).
 
 Connections are re-opened with capped exponential back-off and jitter.  A stream that stops
 sending without disconnecting is caught by OpenCV's read timeout (``stall_timeout_s``) and
@@ -22,12 +25,13 @@ from __future__ import annotations
 
 import contextlib
 import logging
+import math
 import os
 import random
 import threading
 import time
 from collections import deque
-from dataclasses import dataclass
+from dataclasses import dataclass, field
 from pathlib import Path
 from typing import Literal
 from urllib.parse import urlparse
@@ -102,6 +106,46 @@ class SourceStatus:
     last_frame_time: float | None  # unix time of the last captured frame
     last_error: str | None
     media_fps: float | None  # files: the container's frame rate
+
+
+@dataclass
+class StreamClock:
+    """Live frames' times from the stream's own timestamps, on the wall clock's scale.
+
+    The first frame of a connection is stamped with its grab time; each later one with that plus
+    how far its stream timestamp moved on.  A frame whose timestamp is missing or does not move
+    forward (the first frames of a connection may all say 0) comes one nominal interval after the
+    last, or at its grab time if that is later: frames handed over together are never bunched.
+    Should the stream's time drift from the grab times by more than ``max_skew_s`` (a camera clock
+    running off, a jump in the stream), or put a frame within a quarter interval of the last, the
+    clock re-anchors there, never going back.
+    """
+
+    max_skew_s: float = 10.0
+    _interval: float = field(default=0.04, init=False, repr=False)  # the stream's nominal frame interval, s
+    _offset: float | None = field(default=None, init=False, repr=False)  # wall s minus stream s
+    _last_pts: float | None = field(default=None, init=False, repr=False)
+
+    def reset(self, fps: float) -> None:
+        """A new connection at nominally ``fps`` frames a second: its timestamps start afresh."""
+        self._interval = 1.0 / fps if math.isfinite(fps) and 0.0 < fps < 1000.0 else 0.04
+        self._offset = self._last_pts = None
+
+    def __call__(self, pos_msec: float, grabbed: float, last_t: float) -> float:
+        """The frame's time, from its stream timestamp ``pos_msec`` (OpenCV's CAP_PROP_POS_MSEC), its grab
+        time ``grabbed`` and the last frame's time ``last_t`` (0 before the first)."""
+        later = max(grabbed, last_t + self._interval) if last_t > 0.0 else grabbed
+        pts = pos_msec / 1000.0
+        if not (math.isfinite(pts) and pts >= 0.0) or (self._last_pts is not None and pts <= self._last_pts):
+            return later
+        self._last_pts = pts
+        if self._offset is not None:
+            t = self._offset + pts
+            # (closer to the last frame than a quarter interval: the stamps and the clock disagree, re-anchor)
+            if t >= last_t + 0.25 * self._interval and abs(t - grabbed) <= self.max_skew_s:
+                return t
+        self._offset = later - pts
+        return later
 
 
 def parse_source(url: str) -> tuple[SourceKind, str]:
@@ -184,6 +228,8 @@ class VideoSource:
         # clock only when that jumps forward.
         self._anchor = time.time() - time.monotonic()
         self._last_t = 0.0
+        self._stream_clock = StreamClock() if self.kind == "rtsp" else None
+        self._last_stamp = 0.0  # the last live frame's t
         self._pass_frames = 0  # frames read since the current capture was opened
 
     # ---- consumer side -------------------------------------------------------------------
@@ -390,6 +436,8 @@ class VideoSource:
                 self._media_clock = FrameClock(fps)
             # Each pass (a loop, a re-open) starts where the last ended on the source's one timeline.
             pass_ms = self._media_index * 1000.0 / fps
+        if self._stream_clock is not None:
+            self._stream_clock.reset(float(cap.get(cv2.CAP_PROP_FPS) or 0.0))
         pace_start = time.monotonic()
         pace_k = 0
         last_ok = time.monotonic()
@@ -423,7 +471,11 @@ class VideoSource:
                 frame = Frame(image, self._media_index, t, now, self._segment)
                 self._media_index += 1
             else:
-                frame = Frame(image, self._captured, now, now)
+                t = now
+                if self._stream_clock is not None:
+                    t = self._stream_clock(float(cap.get(cv2.CAP_PROP_POS_MSEC)), now, self._last_stamp)
+                self._last_stamp = t
+                frame = Frame(image, self._captured, t, now)
             if not self._put(frame, gen):
                 return "stop"
         return "stop"
