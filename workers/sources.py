@@ -467,7 +467,8 @@ class VideoSource:
             self._pass_frames += 1
             backoff.reset()
             if fps is not None and self._media_clock is not None:
-                t = self._media_clock(float(cap.get(cv2.CAP_PROP_POS_MSEC)) + pass_ms, self._media_index)
+                pos = float(cap.get(cv2.CAP_PROP_POS_MSEC))  # (a missing stamp, NaN or negative, stays one)
+                t = self._media_clock(pos + pass_ms if pos >= 0.0 else pos, self._media_index)
                 frame = Frame(image, self._media_index, t, now, self._segment)
                 self._media_index += 1
             else:
