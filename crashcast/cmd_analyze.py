@@ -36,7 +36,7 @@ def analyze(
     from service.analyze import analyze_video, load_roi
     from service.danger_config import DangerConfig
     from service.detect.base import DetectorError, make_detector
-    from service.output_folder import OutputFolderError
+    from service.output_folder import OutputPathError
     from service.pipeline import PipelineConfig
 
     def fail(msg: str) -> None:
@@ -92,7 +92,7 @@ def analyze(
                     last[0] = done
 
                 summary = analyze_video(video, cal, det, out, config, annotated, max_frames, progress)
-    except OutputFolderError as err:
+    except OutputPathError as err:
         fail(str(err))
     typer.echo(
         json.dumps(

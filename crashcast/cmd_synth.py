@@ -7,7 +7,7 @@ from pathlib import Path
 
 import typer
 
-from service.output_folder import OutputFolderError
+from service.output_folder import OutputPathError
 from service.synth.camera import CameraError
 from service.synth.scenes import SCENES, SceneError, make_scene
 
@@ -43,7 +43,7 @@ def synth(
     try:
         spec = make_scene(scene, seed=seed, duration=duration, fps=fps, width=width, height=height, camera=cam)
         result = render_scene(spec, out, progress=not quiet)
-    except (SceneError, CameraError, ValueError, OutputFolderError) as err:
+    except (SceneError, CameraError, ValueError, OutputPathError) as err:
         _fail(str(err))
     t = result.truth
     typer.echo(
@@ -74,7 +74,7 @@ def synth_suite(
 
     try:
         rows = render_suite(out, only=only or None, width=width, height=height, progress=not quiet)
-    except (SceneError, CameraError, ValueError, OutputFolderError) as err:
+    except (SceneError, CameraError, ValueError, OutputPathError) as err:
         _fail(str(err))
     typer.echo(json.dumps({"out": str(out), "scenes": rows}, indent=1))
 

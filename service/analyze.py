@@ -22,7 +22,7 @@ import numpy as np
 from service.annotate import annotate_frame
 from service.calibration import Calibration
 from service.detect.base import Detector
-from service.output_folder import OutputFolderError, output_folder
+from service.output_folder import OutputPathError, output_folder
 from service.pipeline import STAGES, CameraPipeline, PipelineConfig
 from service.types import Detection
 from service.video import frames, in_thread
@@ -31,12 +31,12 @@ ProgressFn = Callable[[int, int], None]
 
 
 def _annotated_writer(path: str | Path, fps: float, size: tuple[int, int]) -> cv2.VideoWriter:
-    """An open MPEG-4 writer of frames ``size`` (width, height) at ``path``, or OutputFolderError."""
+    """An open MPEG-4 writer of frames ``size`` (width, height) at ``path``, or OutputPathError."""
     p = Path(path)
     output_folder(p.parent, f"the annotated video {p.name}")
     writer = cv2.VideoWriter(str(p), cv2.VideoWriter_fourcc(*"mp4v"), fps, size)
     if not writer.isOpened():
-        raise OutputFolderError(
+        raise OutputPathError(
             f"cannot write the annotated video {p}: OpenCV could not open it for writing "
             "(expected a writable path ending in .mp4, not a folder)"
         )
@@ -104,7 +104,7 @@ def analyze_video(
         # Opened before any work: a path that cannot be written fails at once, not after the whole video.
         try:
             writer = _annotated_writer(annotated, info.fps, (info.width, info.height))
-        except OutputFolderError:
+        except OutputPathError:
             decoded.close()
             raise
     total = info.frames if max_frames is None else min(max_frames, info.frames or max_frames)

@@ -110,11 +110,11 @@ def _format_errors(err: ValidationError) -> str:
     return "; ".join(parts)
 
 
-def check_fits(declared: Size | None, pp: np.ndarray, image_size: tuple[int, int] | None) -> None:
+def check_fits(pp: np.ndarray, image_size: tuple[int, int] | None, declared: Size | None = None) -> None:
     """A calibration made for other images than the camera's (``image_size``, its frames) measures nothing right.
 
-    Refused: a declared ``image_size`` that differs, and a principal point outside the frame (a traffic
-    camera's lies near the centre: outside, the calibration is another resolution's or another camera's).
+    Refused: a principal point ``pp`` outside the frame (a traffic camera's lies near the centre: outside,
+    the calibration is another resolution's or another camera's), and a ``declared`` image size that differs.
     """
     if image_size is None:
         return
@@ -149,13 +149,13 @@ def calibration_from_dict(data: Any, image_size: tuple[int, int] | None = None) 
             if lg.reference is None and lg.scale is None:
                 raise CalibrationError("line-group calibration needs a 'reference' {points, distance_m} or a 'scale'")
             pp = _principal_point(lg.pp, lg.image_size, image_size)
-            check_fits(lg.image_size, pp, image_size)
+            check_fits(pp, image_size, lg.image_size)
             ref = None if lg.reference is None else (np.asarray(lg.reference.points), lg.reference.distance_m)
             return calibrate_from_lines(np.asarray(lg.lines_u), np.asarray(lg.lines_v), pp, ref, lg.scale)
         if "vp1" in data or "vp2" in data:
             vp = VanishingPointCalibration.model_validate(data)
             pp = _principal_point(vp.pp, vp.image_size, image_size)
-            check_fits(vp.image_size, pp, image_size)
+            check_fits(pp, image_size, vp.image_size)
             return Calibration(np.asarray(vp.vp1), np.asarray(vp.vp2), pp, vp.scale)
     except ValidationError as err:
         raise CalibrationError(f"invalid calibration: {_format_errors(err)}") from None

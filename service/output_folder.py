@@ -5,8 +5,8 @@ from __future__ import annotations
 from pathlib import Path
 
 
-class OutputFolderError(OSError):
-    """A folder that outputs were asked for cannot be created or is not a folder."""
+class OutputPathError(OSError):
+    """Outputs cannot be written where they were asked for: the folder cannot be created, or the file opened."""
 
 
 def _why_not(folder: Path, err: OSError) -> str:
@@ -18,7 +18,7 @@ def _why_not(folder: Path, err: OSError) -> str:
 
 
 def output_folder(path: str | Path, what: str = "the outputs") -> Path:
-    """``path`` as a folder that exists (created with its parents when missing), else OutputFolderError.
+    """``path`` as a folder that exists (created with its parents when missing), else OutputPathError.
 
     ``what`` names the outputs in the message, e.g. "the annotated video x.mp4".
     """
@@ -26,7 +26,7 @@ def output_folder(path: str | Path, what: str = "the outputs") -> Path:
     try:
         out.mkdir(parents=True, exist_ok=True)
     except OSError as err:
-        raise OutputFolderError(
+        raise OutputPathError(
             f"cannot write {what} into {out}: {_why_not(out, err)}; expected a folder that exists or can be created"
         ) from None
     return out

@@ -8,7 +8,7 @@ from pathlib import Path
 
 import pytest
 
-from service.output_folder import OutputFolderError, output_folder
+from service.output_folder import OutputPathError, output_folder
 
 
 def _cli(*args: str) -> subprocess.CompletedProcess:
@@ -22,7 +22,7 @@ def test_output_folder_creates_missing_parents_and_names_a_file_in_the_way(tmp_p
     blocker = tmp_path / "file"
     blocker.write_text("keep me")
     for path in (blocker, blocker / "sub" / "deeper"):
-        with pytest.raises(OutputFolderError, match=f"cannot write the plots into {path}: {blocker} is a file"):
+        with pytest.raises(OutputPathError, match=f"cannot write the plots into {path}: {blocker} is a file"):
             output_folder(path, "the plots")
     assert blocker.read_text() == "keep me"
 

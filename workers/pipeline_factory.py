@@ -34,7 +34,7 @@ class PipelineProcessor:
         if size != self._fits:
             # A stream whose resolution is not the calibration's (a substream, a reconfigured camera) would
             # be measured wrong in every metre: refused, frame by frame, with the reason in the camera status.
-            check_fits(None, self.calibration.pp, size)
+            check_fits(self.calibration.pp, size)
             self._fits = size
         return self.pipeline.process(frame, t, frame_idx)
 
