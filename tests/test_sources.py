@@ -11,7 +11,7 @@ import pytest
 from _live_sources import MjpegServer, RtspServer, decode_counter, write_video
 
 from workers.backoff import Backoff
-from workers.sources import SourceError, SourceOptions, StreamClock, VideoSource, parse_source
+from workers.sources import BurstGate, SourceError, SourceOptions, StreamClock, VideoSource, parse_source
 
 CAMERAS = pytest.mark.parametrize("camera", [MjpegServer, RtspServer], ids=["http-mjpeg", "rtsp"])
 FAST_RETRY = {"backoff_initial_s": 0.05, "backoff_max_s": 0.3, "open_timeout_s": 2.0}
@@ -253,6 +253,51 @@ def test_rtsp_frames_keep_the_streams_spacing_through_the_opening_burst_and_a_re
         grabbed = [(b.captured_at - a.captured_at) / (b.index - a.index) for a, b in pairs]
         assert min(grabbed) < 0.01, grabbed  # (the burst was there: frames grabbed milliseconds apart)
     assert second[0].t > first[-1].t  # and time goes on across the reconnect
+
+
+def test_burst_gate_holds_what_may_begin_or_continue_a_burst_and_learns_the_pace() -> None:
+    gate = BurstGate()
+    gate.reset(25.0)
+    assert gate.hold_s(100.0) == pytest.approx(0.02)  # a connection's first frame
+    assert gate.hold_s(100.0005) == pytest.approx(0.02)  # bunched with it
+    assert gate.hold_s(100.04) == 0.0  # at the camera's pace: at once
+    assert gate.hold_s(100.5) == pytest.approx(0.02, rel=0.01)  # after a pause, a burst may follow
+    for k in range(1, 60):  # a 10 fps camera behind a nominal 25: its interval is learnt
+        gate.hold_s(100.5 + 0.1 * k)
+    assert gate.hold_s(100.5 + 0.1 * 60) == 0.0 and gate.hold_s(100.5 + 0.1 * 60 + 0.02) == pytest.approx(
+        0.05, rel=0.05
+    )
+
+
+def test_http_frames_that_come_together_are_not_handed_over_bunched() -> None:
+    """The test MJPEG camera's first frames after each connect arrive within a millisecond; an idle
+    consumer gets the newest of them, never two frames grabbed a millisecond apart (which carry no
+    times of their own: their grab times would be all the pipeline has)."""
+
+    def take(src: VideoSource, n: int) -> list:
+        out: list = []
+        while len(out) < n:
+            f = src.read(timeout=5.0)
+            assert f is not None, f"got only {len(out)} of {n} frames"
+            out.append(f)
+        return out
+
+    cam = MjpegServer(fps=25).start()
+    try:
+        with VideoSource(cam.url, SourceOptions(stall_timeout_s=2.0, **FAST_RETRY)) as src:
+            first = take(src, 20)
+            cam.stop()
+            wait_for(lambda: src.status().failed_opens >= 1, 10.0, "a failed reconnect")
+            cam.start()
+            second = take(src, 20)
+            st = src.status()
+    finally:
+        cam.stop()
+    for run in (first, second):
+        per_frame = [(b.t - a.t) / (b.index - a.index) for a, b in zip(run, run[1:], strict=False)]
+        assert min(per_frame) >= 0.02, per_frame  # the camera's 40 ms a frame, give or take its jitter
+        assert all(f.t == f.captured_at for f in run)  # (grab times: MJPEG has none of its own)
+    assert st.dropped >= 2  # the bunched ones replaced in the slot before anyone took them
 
 
 @CAMERAS

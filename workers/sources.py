@@ -12,7 +12,9 @@ Timestamps stay true: an RTSP frame carries the stream's own (RTP) timestamp on 
 scale (`StreamClock`): OpenCV hands over the frames it buffered while opening, about 0.85 s of them
 within 13 ms, and their grab times would bunch them (a car 1 m on in 0.5 ms: thousands of km/h).
 Other live frames (HTTP MJPEG has no timestamps of its own) carry the wall-clock time they were
-grabbed.  Both are kept non-decreasing should the system clock be set back.  A file frame carries
+grabbed; those that may begin or continue a burst wait half a frame interval in the slot for a newer
+one (`BurstGate`), so frames that came together are not handed over a millisecond apart.  Both are
+kept non-decreasing should the system clock be set back.  A file frame carries
 its media time (`service.video.FrameClock`; it keeps increasing across loops).
 
 Connections are re-opened with capped exponential back-off and jitter.  A stream that stops
@@ -148,6 +150,39 @@ class StreamClock:
         return later
 
 
+@dataclass
+class BurstGate:
+    """How long a live frame without timestamps of its own waits in the slot before it may be taken.
+
+    Frames that come together (after a reconnect, or a network hiccup) were sent over a longer time
+    than they took to arrive, and grab times would bunch them.  So a frame that may begin or continue
+    such a burst waits half a frame interval, for a newer one to replace it: the first frame of a
+    connection, one that came after a pause of over 1.5 intervals, and one that came within a quarter
+    interval of the last.  A frame at the camera's own pace is handed over at once.  The interval is
+    learnt from the gaps between frames (those between a quarter and four intervals), starting from
+    the nominal rate, so a camera slower or faster than its stream says is followed.
+    """
+
+    _interval: float = field(default=0.04, init=False, repr=False)  # s
+    _last_grab: float | None = field(default=None, init=False, repr=False)
+
+    def reset(self, fps: float) -> None:
+        """A new connection at nominally ``fps`` frames a second."""
+        if math.isfinite(fps) and 0.0 < fps < 1000.0:
+            self._interval = 1.0 / fps
+        self._last_grab = None
+
+    def hold_s(self, grabbed: float) -> float:
+        """How long the frame grabbed at ``grabbed`` (monotonic s) waits in the slot."""
+        last, self._last_grab = self._last_grab, grabbed
+        if last is None:
+            return 0.5 * self._interval
+        gap, interval = grabbed - last, self._interval
+        if 0.25 * interval <= gap <= 4.0 * interval:  # a frame interval, not a burst or an outage: learn it
+            self._interval += 0.1 * (gap - interval)
+        return 0.5 * interval if gap < 0.25 * interval or gap > 1.5 * interval else 0.0
+
+
 def parse_source(url: str) -> tuple[SourceKind, str]:
     """Classify a source string: ``rtsp://``/``rtsps://``, ``http(s)://``, ``file://PATH`` or a plain path."""
     if not isinstance(url, str) or not url.strip():
@@ -229,6 +264,8 @@ class VideoSource:
         self._anchor = time.time() - time.monotonic()
         self._last_t = 0.0
         self._stream_clock = StreamClock() if self.kind == "rtsp" else None
+        self._burst_gate = BurstGate() if self.kind == "http" else None
+        self._slot_ready = 0.0  # monotonic time from which the slot's frame may be taken
         self._last_stamp = 0.0  # the last live frame's t
         self._pass_frames = 0  # frames read since the current capture was opened
 
@@ -244,13 +281,15 @@ class VideoSource:
         """The newest frame not yet taken, waiting up to ``timeout`` s; None on timeout, end or stop."""
         deadline = None if timeout is None else time.monotonic() + timeout
         with self._cond:
-            while self._slot is None:
-                if self._stop.is_set() or self._state == "ended":
+            while self._slot is None or time.monotonic() < self._slot_ready:
+                if self._stop.is_set() or (self._slot is None and self._state == "ended"):
                     return None
-                remaining = 0.5 if deadline is None else deadline - time.monotonic()
+                now = time.monotonic()
+                remaining = 0.5 if deadline is None else deadline - now
                 if remaining <= 0:
                     return None
-                self._cond.wait(min(remaining, 0.5))
+                wait = min(remaining, 0.5) if self._slot is None else min(remaining, self._slot_ready - now)
+                self._cond.wait(max(wait, 0.0))
                 self._watchdog()
             frame, self._slot = self._slot, None
             self._delivered += 1
@@ -438,6 +477,8 @@ class VideoSource:
             pass_ms = self._media_index * 1000.0 / fps
         if self._stream_clock is not None:
             self._stream_clock.reset(float(cap.get(cv2.CAP_PROP_FPS) or 0.0))
+        if self._burst_gate is not None:
+            self._burst_gate.reset(float(cap.get(cv2.CAP_PROP_FPS) or 0.0))
         pace_start = time.monotonic()
         pace_k = 0
         last_ok = time.monotonic()
@@ -477,7 +518,8 @@ class VideoSource:
                     t = self._stream_clock(float(cap.get(cv2.CAP_PROP_POS_MSEC)), now, self._last_stamp)
                 self._last_stamp = t
                 frame = Frame(image, self._captured, t, now)
-            if not self._put(frame, gen):
+            hold = self._burst_gate.hold_s(time.monotonic()) if self._burst_gate is not None else 0.0
+            if not self._put(frame, gen, hold):
                 return "stop"
         return "stop"
 
@@ -490,7 +532,8 @@ class VideoSource:
         self._last_t = t
         return t
 
-    def _put(self, frame: Frame, gen: int) -> bool:
+    def _put(self, frame: Frame, gen: int, hold_s: float = 0.0) -> bool:
+        """Hand ``frame`` over (replacing one not yet taken, unless lossless), takeable after ``hold_s``."""
         with self._cond:
             if self._lossless:
                 while self._slot is not None and self._current(gen):
@@ -500,6 +543,7 @@ class VideoSource:
             elif self._slot is not None:
                 self._dropped += 1  # the consumer never saw it: the newer frame wins
             self._slot = frame
+            self._slot_ready = time.monotonic() + hold_s
             self._captured += 1
             self._times.append(frame.captured_at)
             self._last_frame_time = frame.captured_at
