@@ -224,11 +224,11 @@ def test_stream_clock_spaces_a_burst_by_its_stamps_and_never_goes_back() -> None
     assert (a, b) == (3000.0, pytest.approx(3000.04)) and c == pytest.approx(3000.08)
 
 
-def test_rtsp_frames_keep_the_streams_spacing_through_the_opening_burst_and_a_reconnect() -> None:
-    """OpenCV hands over the frames it buffered while opening within milliseconds; their times are the
-    stream's (RTP) ones, 1/25 s apart, not their grab times (then a car 1 m on in 0.5 ms: 7200 km/h)."""
+def _frames_around_a_reconnect(camera: type, n: int) -> tuple[list, list, object]:
+    """``n`` frames read as fast as they come from a fresh connection to ``camera`` (fps 25), ``n`` more after
+    it went away and came back, and the source's status at the end."""
 
-    def take(src: VideoSource, n: int) -> list:
+    def take(src: VideoSource) -> list:
         out: list = []
         while len(out) < n:
             f = src.read(timeout=5.0)
@@ -236,21 +236,31 @@ def test_rtsp_frames_keep_the_streams_spacing_through_the_opening_burst_and_a_re
             out.append(f)
         return out
 
-    cam = RtspServer(fps=25).start()
+    cam = camera(fps=25).start()
     try:
         with VideoSource(cam.url, SourceOptions(stall_timeout_s=2.0, **FAST_RETRY)) as src:
-            first = take(src, 30)
+            first = take(src)
             cam.stop()
             wait_for(lambda: src.status().failed_opens >= 1, 10.0, "a failed reconnect")
             cam.start()
-            second = take(src, 30)
+            return first, take(src), src.status()
     finally:
         cam.stop()
+
+
+def _per_frame(run: list, when: str) -> list[float]:
+    """Seconds per camera frame between the frames handed over one after another (``when``: t or captured_at)."""
+    return [(getattr(b, when) - getattr(a, when)) / (b.index - a.index) for a, b in zip(run, run[1:], strict=False)]
+
+
+def test_rtsp_frames_keep_the_streams_spacing_through_the_opening_burst_and_a_reconnect() -> None:
+    """OpenCV hands over the frames it buffered while opening within milliseconds; their times are the
+    stream's (RTP) ones, 1/25 s apart, not their grab times (then a car 1 m on in 0.5 ms: 7200 km/h)."""
+    first, second, _ = _frames_around_a_reconnect(RtspServer, 30)
     for run in (first, second):
-        pairs = list(zip(run, run[1:], strict=False))
-        per_frame = [(b.t - a.t) / (b.index - a.index) for a, b in pairs]
+        per_frame = _per_frame(run, "t")
         assert all(0.02 <= dt <= 0.08 for dt in per_frame), per_frame  # the camera's 40 ms, give or take
-        grabbed = [(b.captured_at - a.captured_at) / (b.index - a.index) for a, b in pairs]
+        grabbed = _per_frame(run, "captured_at")
         assert min(grabbed) < 0.01, grabbed  # (the burst was there: frames grabbed milliseconds apart)
     assert second[0].t > first[-1].t  # and time goes on across the reconnect
 
@@ -264,38 +274,17 @@ def test_burst_gate_holds_what_may_begin_or_continue_a_burst_and_learns_the_pace
     assert gate.hold_s(100.5) == pytest.approx(0.02, rel=0.01)  # after a pause, a burst may follow
     for k in range(1, 60):  # a 10 fps camera behind a nominal 25: its interval is learnt
         gate.hold_s(100.5 + 0.1 * k)
-    assert gate.hold_s(100.5 + 0.1 * 60) == 0.0 and gate.hold_s(100.5 + 0.1 * 60 + 0.02) == pytest.approx(
-        0.05, rel=0.05
-    )
+    assert gate.hold_s(106.5) == 0.0  # 0.1 s is its pace now
+    assert gate.hold_s(106.52) == pytest.approx(0.05, rel=0.05)  # and a frame 20 ms on is bunched: held
 
 
 def test_http_frames_that_come_together_are_not_handed_over_bunched() -> None:
     """The test MJPEG camera's first frames after each connect arrive within a millisecond; an idle
     consumer gets the newest of them, never two frames grabbed a millisecond apart (which carry no
     times of their own: their grab times would be all the pipeline has)."""
-
-    def take(src: VideoSource, n: int) -> list:
-        out: list = []
-        while len(out) < n:
-            f = src.read(timeout=5.0)
-            assert f is not None, f"got only {len(out)} of {n} frames"
-            out.append(f)
-        return out
-
-    cam = MjpegServer(fps=25).start()
-    try:
-        with VideoSource(cam.url, SourceOptions(stall_timeout_s=2.0, **FAST_RETRY)) as src:
-            first = take(src, 20)
-            cam.stop()
-            wait_for(lambda: src.status().failed_opens >= 1, 10.0, "a failed reconnect")
-            cam.start()
-            second = take(src, 20)
-            st = src.status()
-    finally:
-        cam.stop()
+    first, second, st = _frames_around_a_reconnect(MjpegServer, 20)
     for run in (first, second):
-        per_frame = [(b.t - a.t) / (b.index - a.index) for a, b in zip(run, run[1:], strict=False)]
-        assert min(per_frame) >= 0.02, per_frame  # the camera's 40 ms a frame, give or take its jitter
+        assert min(_per_frame(run, "t")) >= 0.02, _per_frame(run, "t")  # the camera's 40 ms, give or take
         assert all(f.t == f.captured_at for f in run)  # (grab times: MJPEG has none of its own)
     assert st.dropped >= 2  # the bunched ones replaced in the slot before anyone took them
 
