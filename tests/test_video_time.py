@@ -114,3 +114,21 @@ def test_a_worker_reading_the_file_gives_its_frames_the_true_times_on_every_loop
     second = [t for seg, t in got if seg == 1]  # the second pass goes on from where the first ended
     np.testing.assert_allclose(second, duration + np.array(keep) / 25.0, atol=1e-3)
     assert all(b > a for (_, a), (_, b) in zip(got, got[1:], strict=False))
+
+
+def test_a_worker_plays_the_file_as_it_was_recorded(dropped) -> None:
+    """Played like a camera, each frame is handed over at its media time: the gap's frames, 80 ms apart
+    in the recording, come 80 ms apart, the others 40 ms apart."""
+    from workers.sources import SourceOptions, VideoSource
+
+    _, vfr, keep = dropped
+    got = []
+    with VideoSource(str(vfr), SourceOptions(realtime=True)) as src:
+        while len(got) < 100:  # through the gap (frames 60-89 of the file are its original 60-118)
+            f = src.read(timeout=5.0)
+            assert f is not None
+            got.append(f)
+    media = np.diff([f.t for f in got])
+    played = np.diff([f.captured_at for f in got])
+    assert {round(x, 2) for x in media} == {0.04, 0.08}
+    np.testing.assert_allclose(played, media, atol=0.015)

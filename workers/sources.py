@@ -15,7 +15,8 @@ Other live frames (HTTP MJPEG has no timestamps of its own) carry the wall-clock
 grabbed; those that may begin or continue a burst wait half a frame interval in the slot for a newer
 one (`BurstGate`), so frames that came together are not handed over a millisecond apart.  Both are
 kept non-decreasing should the system clock be set back.  A file frame carries
-its media time (`service.video.FrameClock`; it keeps increasing across loops).
+its media time (`service.video.FrameClock`; it keeps increasing across loops), and a file played
+in real time hands each frame over at that time.
 
 Connections are re-opened with capped exponential back-off and jitter.  A stream that stops
 sending without disconnecting is caught by OpenCV's read timeout (``stall_timeout_s``) and
@@ -479,17 +480,9 @@ class VideoSource:
             self._stream_clock.reset(float(cap.get(cv2.CAP_PROP_FPS) or 0.0))
         if self._burst_gate is not None:
             self._burst_gate.reset(float(cap.get(cv2.CAP_PROP_FPS) or 0.0))
-        pace_start = time.monotonic()
-        pace_k = 0
+        pace: tuple[float, float] | None = None  # (monotonic s, media s) of the pass's pacing anchor
         last_ok = time.monotonic()
         while self._current(gen):
-            if fps is not None and opts.realtime:
-                due = pace_start + pace_k / fps
-                lag = time.monotonic() - due
-                if lag < 0 and self._stop.wait(-lag):
-                    return "stop"
-                if lag > 1.0:  # far behind (slow decode): re-anchor instead of bursting to catch up
-                    pace_start, pace_k = time.monotonic(), 0
             self._op_started = time.monotonic()
             ok, image = cap.read()
             if gen != self._gen:
@@ -502,18 +495,25 @@ class VideoSource:
                     return "eof"
                 silent = time.monotonic() - last_ok
                 return "stalled" if silent >= 0.8 * opts.stall_timeout_s else "lost"
-            now = self._capture_time()
             last_ok = time.monotonic()
-            pace_k += 1
             self._pass_frames += 1
             backoff.reset()
             if fps is not None and self._media_clock is not None:
                 pos = float(cap.get(cv2.CAP_PROP_POS_MSEC))  # (a missing stamp, NaN or negative, stays one)
                 t = self._media_clock(pos + pass_ms if pos >= 0.0 else pos, self._media_index)
-                frame = Frame(image, self._media_index, t, now, self._segment)
+                if opts.realtime:
+                    # Played like a camera: each frame handed over at its media time (a dropped-frame
+                    # gap or a variable rate plays as recorded), from the pass's first frame on.
+                    pace = pace or (time.monotonic(), t)
+                    lag = time.monotonic() - (pace[0] + t - pace[1])
+                    if lag < 0 and self._stop.wait(-lag):
+                        return "stop"
+                    if lag > 1.0:  # far behind (slow decode): re-anchor instead of bursting to catch up
+                        pace = (time.monotonic(), t)
+                frame = Frame(image, self._media_index, t, self._capture_time(), self._segment)
                 self._media_index += 1
             else:
-                t = now
+                t = now = self._capture_time()
                 if self._stream_clock is not None:
                     t = self._stream_clock(float(cap.get(cv2.CAP_PROP_POS_MSEC)), now, self._last_stamp)
                 self._last_stamp = t
