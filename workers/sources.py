@@ -78,7 +78,7 @@ class SourceOptions:
     backoff_initial_s: float = 0.5
     backoff_max_s: float = 10.0
     backoff_jitter: float = 0.5
-    default_fps: float = 25.0  # for files whose container does not say
+    default_fps: float = 25.0  # nominal rate of files and streams whose container does not say
     decode_threads: int = 0  # FFmpeg decoder threads; 0 = library default (1 is kinder on small machines)
     rtsp_transport: str = "tcp"  # interleaved TCP survives NAT and packet loss better than UDP
 
@@ -130,8 +130,8 @@ class StreamClock:
     _last_pts: float | None = field(default=None, init=False, repr=False)
 
     def reset(self, fps: float) -> None:
-        """A new connection at nominally ``fps`` frames a second: its timestamps start afresh."""
-        self._interval = 1.0 / fps if math.isfinite(fps) and 0.0 < fps < 1000.0 else 0.04
+        """A new connection at nominally ``fps`` (> 0) frames a second: its timestamps start afresh."""
+        self._interval = 1.0 / fps
         self._offset = self._last_pts = None
 
     def __call__(self, pos_msec: float, grabbed: float, last_t: float) -> float:
@@ -168,9 +168,8 @@ class BurstGate:
     _last_grab: float | None = field(default=None, init=False, repr=False)
 
     def reset(self, fps: float) -> None:
-        """A new connection at nominally ``fps`` frames a second."""
-        if math.isfinite(fps) and 0.0 < fps < 1000.0:
-            self._interval = 1.0 / fps
+        """A new connection at nominally ``fps`` (> 0) frames a second."""
+        self._interval = 1.0 / fps
         self._last_grab = None
 
     def hold_s(self, grabbed: float) -> float:
@@ -466,20 +465,22 @@ class VideoSource:
         """Read frames from an open capture until it fails; return why it stopped."""
         opts = self.options
         self._pass_frames = 0
-        fps = None
+        # The stream's nominal rate, where it says one (a file's container, an RTSP stream's SDP).
+        nominal = float(cap.get(cv2.CAP_PROP_FPS) or 0.0)
+        nominal = nominal if math.isfinite(nominal) and 0.0 < nominal < 1000.0 else opts.default_fps
+        media_clock: FrameClock | None = None  # files only
         pass_ms = 0.0
         if self.kind == "file":
-            fps = cap.get(cv2.CAP_PROP_FPS)
-            fps = float(fps) if np.isfinite(fps) and 0 < fps < 1000 else opts.default_fps
-            self._media_fps = fps
-            if self._media_clock is None or self._media_clock.fps != fps:
-                self._media_clock = FrameClock(fps)
+            self._media_fps = nominal
+            if self._media_clock is None or self._media_clock.fps != nominal:
+                self._media_clock = FrameClock(nominal)
+            media_clock = self._media_clock
             # Each pass (a loop, a re-open) starts where the last ended on the source's one timeline.
-            pass_ms = self._media_index * 1000.0 / fps
+            pass_ms = self._media_index * 1000.0 / nominal
         if self._stream_clock is not None:
-            self._stream_clock.reset(float(cap.get(cv2.CAP_PROP_FPS) or 0.0))
+            self._stream_clock.reset(nominal)
         if self._burst_gate is not None:
-            self._burst_gate.reset(float(cap.get(cv2.CAP_PROP_FPS) or 0.0))
+            self._burst_gate.reset(nominal)
         pace: tuple[float, float] | None = None  # (monotonic s, media s) of the pass's pacing anchor
         last_ok = time.monotonic()
         while self._current(gen):
@@ -498,9 +499,9 @@ class VideoSource:
             last_ok = time.monotonic()
             self._pass_frames += 1
             backoff.reset()
-            if fps is not None and self._media_clock is not None:
+            if media_clock is not None:
                 pos = float(cap.get(cv2.CAP_PROP_POS_MSEC))  # (a missing stamp, NaN or negative, stays one)
-                t = self._media_clock(pos + pass_ms if pos >= 0.0 else pos, self._media_index)
+                t = media_clock(pos + pass_ms if pos >= 0.0 else pos, self._media_index)
                 if opts.realtime:
                     # Played like a camera: each frame handed over at its media time (a dropped-frame
                     # gap or a variable rate plays as recorded), from the pass's first frame on.
