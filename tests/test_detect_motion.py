@@ -459,3 +459,61 @@ def test_in_a_dark_scene_shadow_candidates_are_bodies(road: float, noise: float,
         assert abs(err) <= 1.5, err  # the box reaches the lower body's bottom
     else:
         assert err < -10.0, err  # the lower body (16 px) is MOG2's shadow
+
+
+def _dense_lane_frames(seed: int):  # noqa: ANN202
+    """640x360 frames of a plain road; during the 2 s warm-up a lane (rows 150-180) is packed with dark
+    vehicles of many colours, 40 px long with 30 px gaps at 20 px a frame (each covers a pixel for two frames, the
+    lane for 57 % of the time); after it the lane is empty but for one blue vehicle from 2.4 s on."""
+    rng = np.random.default_rng(seed)
+    road = np.clip(110 + cv2.GaussianBlur(rng.normal(0, 6, (360, 640)), (0, 0), 2.0), 0, 255)
+    road = np.repeat(road[..., None], 3, axis=2)
+    colours = rng.integers(20, 80, (200, 3))
+    for i in range(int(4.0 * FPS)):
+        t = i / FPS
+        frame = road + rng.normal(0, 1.5, road.shape)
+        box = None
+        if t < 2.0:
+            for k in range(200):
+                x = 640 - 20 * i + 70 * k - 700
+                if -40 < x < 640:
+                    frame[150:180, max(x, 0) : max(x + 40, 0)] = colours[k]
+        elif t >= 2.4:
+            x = int(640 - 12 * (i - int(2.4 * FPS)) - 60)
+            frame[152:178, x : x + 60] = (40, 90, 200)
+            box = np.array([x, 152, x + 60, 178], float)
+        yield np.clip(frame, 0, 255).astype(np.uint8), t, box
+
+
+def test_a_lane_packed_during_the_warm_up_leaves_no_ghost() -> None:
+    """The seed is the empty road where traffic covered it more than half the warm-up with vehicles of many
+    colours: a per-pixel median there is a mixture of their colours, a ghost strip that shows as foreground
+    once the road is empty and that merges with the next vehicle to pass."""
+    det = MotionDetector()
+    ghost_frames, boxes = 0, []
+    for frame, t, box in _dense_lane_frames(seed=1):
+        dets = det.detect(frame, t)
+        if t < det.warmup_s:
+            continue
+        if box is None:
+            ghost_frames += bool(dets)
+        elif box[0] > 0 and box[2] < 640:
+            best = max((float(box_iou(d.box[None], box[None])[0, 0]) for d in dets), default=0.0)
+            boxes.append(best)
+    assert ghost_frames == 0, f"{ghost_frames} frames of the empty road after the warm-up had detections"
+    assert len(boxes) >= 20 and min(boxes) >= 0.8, boxes
+
+
+def test_seed_is_the_median_where_the_road_shows_most_of_the_time() -> None:
+    from service.detect.motion import _median_u8, _seed_u8
+
+    rng = np.random.default_rng(3)
+    stack = np.clip(100 + rng.normal(0, 2, (25, 12, 16, 3)), 0, 255).astype(np.uint8)
+    stack[:8, :4] = rng.integers(0, 256, (8, 1, 1, 3))  # a third of the time a vehicle: the median holds
+    stack[:, 4:8, :8] = 200  # a vehicle that stands all the warm-up is background
+    stack[:16, 8:, :8] = rng.integers(0, 70, (16, 1, 1, 3))  # 16 of 25 samples covered by dark vehicles
+    seed, med = _seed_u8(stack, 10.0), _median_u8(stack)
+    assert np.array_equal(seed[:8], med[:8])
+    assert np.all(seed[4:8, :8] == 200)
+    assert np.abs(seed[8:, :8].astype(int) - 100).max() <= 3  # the road's cluster, not the median's mixture
+    assert np.abs(med[8:, :8].astype(int) - 100).max() > 10  # (which the median is)

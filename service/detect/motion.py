@@ -26,7 +26,9 @@ anti-aliased, compressed video it widens boxes by about a pixel (the soft edge p
 is off by default; see bench/detectors.py for both.
 
 Warm-up: the first `warmup_s` seconds are collected and the background is seeded with their per-pixel
-median (no detections meanwhile), and the sensor noise is measured from them to set MOG2's variances.
+median, or where vehicles covered a pixel most of the time (dense traffic; the far end of a lane, where
+perspective packs vehicles together) with the largest cluster of like colours, which is the road's (no
+detections meanwhile); the sensor noise is measured from them to set MOG2's variances.
 Then the learning rate follows the timestamps, not frame counts (dropped frames change nothing): an object
 that stands still for `absorb_s` seconds becomes background, slow lighting changes are followed at that
 pace, and for `settle_s` seconds after the seeding the absorption is faster so that ghosts of vehicles the
@@ -49,6 +51,7 @@ from service.types import VEHICLE_CLASSES, Detection
 
 SizeToClass = Callable[[np.ndarray, float], str]
 SETTLE_ABSORB_S = 1.5  # absorption time (s) right after the seeding
+SEED_TOL_SIGMAS = 4.0  # a seed cluster spans this many noise sigmas (plus 2 grey levels of compression shimmer)
 SHADOW_SAMPLES = 4000  # candidate pixels a frame that feed the shadow histogram while it shows no band
 LIGHTING_TOLERANCE = 0.06  # candidates within this of the whole frame's brightness ratio are lighting
 # A background whose median grey (0-255) is under this is a scene no sun lights (night): it has no cast
@@ -98,6 +101,32 @@ def _median_u8(stack: np.ndarray) -> np.ndarray:
         return _kth_u8(stack, n // 2)
     lo, hi = _kth_u8(stack, n // 2 - 1), _kth_u8(stack, n // 2)
     return ((lo.astype(np.uint16) + hi) // 2).astype(np.uint8)
+
+
+def _seed_u8(stack: np.ndarray, tol: float) -> np.ndarray:
+    """The empty road from a uint8 stack of frames (N, H, W, 3): per pixel the median, or where fewer than
+    half the samples lie near the median (vehicles cover the pixel most of the time: dense traffic, the far
+    end of a lane where perspective packs vehicles together), the mean colour of the largest cluster of
+    samples within ``tol`` grey levels of one another in every channel.
+
+    The road shows there longer than any one vehicle does, so its cluster is the largest even where the
+    median is a mixture of vehicles' colours (a ghost the detector would merge passing vehicles with)."""
+    med = _median_u8(stack)
+    n = len(stack)
+    near = (np.abs(stack.astype(np.int16) - med).max(axis=-1) <= tol).sum(axis=0)  # (H, W)
+    ys, xs = np.nonzero(near * 2 < n)
+    if len(ys) == 0:
+        return med
+    px = stack[:, ys, xs].astype(np.int16)  # (N, K, 3)
+    close = np.abs(px[:, None] - px[None]).max(axis=-1) <= tol  # (N, N, K)
+    best = np.argmax(close.sum(axis=1), axis=0)  # (K,) the sample with the most neighbours
+    members = close[best, :, np.arange(len(best))].T  # (N, K)
+    count = members.sum(axis=0)
+    mean = (px * members[..., None]).sum(axis=0) / count[:, None]
+    ok = count > near[ys, xs]  # a cluster larger than the median's, else the median stays
+    seed = med.copy()
+    seed[ys[ok], xs[ok]] = np.round(mean[ok]).astype(np.uint8)
+    return seed
 
 
 def smooth_closed(points: np.ndarray, sigma: float) -> np.ndarray:
@@ -322,11 +351,13 @@ class MotionDetector:
     # -- per-frame -------------------------------------------------------------------------------------
 
     def _seed(self, small: np.ndarray, t: float) -> bool:
-        """Collect warm-up frames; at the end, seed the model with their per-pixel median.  True while warming.
+        """Collect warm-up frames; at the end, seed the model with the empty road (`_seed_u8`).  True while
+        warming.
 
         A running mean would learn vehicles that pass during the warm-up into the background (ghosts that
         then linger for `history_s`); the median of frames spread over the warm-up is the empty road as
-        long as no pixel is covered more than half the time.
+        long as no pixel is covered more than half the time, and where one is, the road's colour is still
+        the one seen most often.
         """
         if self._t0 is None:
             self._t0 = t
@@ -338,8 +369,8 @@ class MotionDetector:
         if self._samples:
             pick = np.linspace(0, len(self._samples) - 1, min(len(self._samples), self.max_seed_frames)).round()
             stack = np.stack([self._samples[int(i)] for i in pick])
-            seed = _median_u8(stack) if len(stack) > 2 else stack[-1]
             self._set_noise(stack)
+            seed = _seed_u8(stack, SEED_TOL_SIGMAS * self.noise_sigma + 2.0) if len(stack) > 2 else stack[-1]
             if self.algorithm == "mog2":
                 self._sub.apply(seed, learningRate=1.0)
             else:  # KNN keeps a sample set (learning rate 1 leaves it empty): fill it with the seed, automatically
