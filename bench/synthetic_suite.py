@@ -1,6 +1,7 @@
 """The issue-3 accuracy figures on the synthetic suite, end to end with the real CLI:
 
     python bench/synthetic_suite.py --root /tmp/crashcast-suite [--jobs 2] [--detector motion]
+    python bench/synthetic_suite.py --root /tmp/crashcast-holdout --holdout
 
 1. `crashcast synth-suite --out ROOT/truth` (skipped when already rendered),
 2. `crashcast analyze` on every scene's video with its noisy-lines calibration (what a user
@@ -34,13 +35,18 @@ def main() -> None:
     ap.add_argument("--exact", action="store_true", help="use the exact calibration instead of the noisy lines")
     ap.add_argument("--annotated", action="store_true", help="also write annotated videos")
     ap.add_argument("--detector-option", action="append", default=[], help="KEY=VALUE passed to analyze")
+    ap.add_argument(
+        "--holdout",
+        action="store_true",
+        help="render the held-out suite (cameras and seeds never used to tune crashcast) when ROOT has none",
+    )
     args = ap.parse_args()
     exe = [sys.executable, "-m", "crashcast"]
     truth = args.root / "truth"
     t0 = time.perf_counter()
     if not any(truth.glob("*/truth.json")):
         print(f"rendering the suite into {truth} ...", flush=True)
-        run([*exe, "synth-suite", "--out", str(truth)])
+        run([*exe, "synth-suite", "--out", str(truth), *(["--holdout"] if args.holdout else [])])
     scenes = sorted(p for p in truth.iterdir() if (p / "truth.json").exists())
     print(f"{len(scenes)} scenes ({time.perf_counter() - t0:.0f} s); analysing with {args.jobs} jobs ...", flush=True)
 

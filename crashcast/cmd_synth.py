@@ -68,12 +68,15 @@ def synth_suite(
     width: int = typer.Option(1920, "--width"),
     height: int = typer.Option(1080, "--height"),
     quiet: bool = typer.Option(False, "--quiet"),
+    holdout: bool = typer.Option(
+        False, "--holdout", help="the held-out suite: other cameras and seeds, never used to tune crashcast"
+    ),
 ) -> None:
     """Render the evaluation suite (service/synth/suite.py) and write suite.json."""
     from service.synth.suite import render_suite
 
     try:
-        rows = render_suite(out, only=only or None, width=width, height=height, progress=not quiet)
+        rows = render_suite(out, only=only or None, width=width, height=height, progress=not quiet, holdout=holdout)
     except (SceneError, CameraError, ValueError, OutputPathError) as err:
         _fail(str(err))
     typer.echo(json.dumps({"out": str(out), "scenes": rows}, indent=1))

@@ -35,6 +35,10 @@ class SuiteEntry:
     duration: float
     overrides: tuple[tuple[str, object], ...] = ()
 
+    @property
+    def camera_params(self) -> dict:
+        return {**CAMERAS, **HOLDOUT_CAMERAS}[self.camera]
+
     def spec(self, width: int = 1920, height: int = 1080, fps: float = 25.0) -> SceneSpec:
         return make_scene(
             self.scene,
@@ -43,7 +47,7 @@ class SuiteEntry:
             fps=fps,
             width=width,
             height=height,
-            camera=CAMERAS[self.camera],
+            camera=self.camera_params,
             **dict(self.overrides),
         )
 
@@ -64,6 +68,32 @@ SUITE: tuple[SuiteEntry, ...] = (
 )
 
 
+# The held-out suite: the same six scene types on cameras and seeds that no development decision has
+# seen (crashcast's defaults were chosen on SUITE).  Its figures say how the method carries over to
+# cameras it was not tuned on; run it rarely and never tune against it, or it stops saying that.
+HOLDOUT_CAMERAS: dict[str, dict] = {
+    "overpass_along": {"height_m": 9.0, "pitch_deg": 16.0, "yaw_deg": 6.0, "roll_deg": 0.5, "fov_deg": 55.0},
+    "pole_low_left": {"height_m": 5.5, "pitch_deg": 7.0, "yaw_deg": 35.0, "roll_deg": -1.0, "fov_deg": 65.0},
+    "tower_tele": {"height_m": 18.0, "pitch_deg": 12.0, "yaw_deg": -8.0, "roll_deg": 0.0, "fov_deg": 38.0},
+    "mast_oblique": {"height_m": 11.0, "pitch_deg": 20.0, "yaw_deg": -50.0, "roll_deg": 1.5, "fov_deg": 72.0},
+}
+
+HOLDOUT: tuple[SuiteEntry, ...] = (
+    SuiteEntry("steady_overpass", "steady", "overpass_along", 101, 20.0),
+    SuiteEntry("steady_tower", "steady", "tower_tele", 102, 20.0),
+    SuiteEntry("following_oblique", "following", "mast_oblique", 103, 20.0),
+    SuiteEntry("rear_end_lowleft_going", "rear_end", "pole_low_left", 104, 20.0),
+    SuiteEntry("rear_end_overpass_coming", "rear_end", "overpass_along", 105, 20.0, (("event_heading", "coming"),)),
+    SuiteEntry("rear_end_tower_going", "rear_end", "tower_tele", 106, 20.0),
+    SuiteEntry("sideswipe_oblique_coming", "sideswipe", "mast_oblique", 107, 20.0, (("event_heading", "coming"),)),
+    SuiteEntry("sideswipe_lowleft_going", "sideswipe", "pole_low_left", 108, 20.0, (("event_heading", "going"),)),
+    SuiteEntry("stopped_tower_coming", "stopped", "tower_tele", 109, 25.0, (("event_heading", "coming"),)),
+    SuiteEntry("stopped_oblique_going", "stopped", "mast_oblique", 110, 25.0),
+    SuiteEntry("lowlight_overpass", "lowlight", "overpass_along", 111, 20.0),
+    SuiteEntry("lowlight_lowleft", "lowlight", "pole_low_left", 112, 15.0),
+)
+
+
 def render_suite(
     out_dir: str | Path,
     only: list[str] | None = None,
@@ -71,17 +101,20 @@ def render_suite(
     height: int = 1080,
     fps: float = 25.0,
     progress: bool = True,
+    holdout: bool = False,
 ) -> list[dict]:
-    """Render every suite scene into ``out_dir/<name>/``; write ``out_dir/suite.json``."""
+    """Render every suite scene (``holdout``: every held-out scene) into ``out_dir/<name>/``; write
+    ``out_dir/suite.json``."""
     out = output_folder(out_dir, "the suite")
-    names = {e.name for e in SUITE}
+    entries = HOLDOUT if holdout else SUITE
+    names = {e.name for e in entries}
     if only:
         unknown = sorted(set(only) - names)
         if unknown:
             raise ValueError(f"unknown suite scene(s) {unknown}; expected some of {sorted(names)}")
     rows = []
     t0 = time.perf_counter()
-    for e in SUITE:
+    for e in entries:
         if only and e.name not in only:
             continue
         r = render_scene(e.spec(width, height, fps), out / e.name, progress=progress)
@@ -90,7 +123,7 @@ def render_suite(
                 "name": e.name,
                 "scene": e.scene,
                 "camera": e.camera,
-                "camera_params": CAMERAS[e.camera],
+                "camera_params": e.camera_params,
                 "seed": e.seed,
                 "duration_s": e.duration,
                 "frames": r.n_frames,
