@@ -517,3 +517,22 @@ def test_seed_is_the_median_where_the_road_shows_most_of_the_time() -> None:
     assert np.all(seed[4:8, :8] == 200)
     assert np.abs(seed[8:, :8].astype(int) - 100).max() <= 3  # the road's cluster, not the median's mixture
     assert np.abs(med[8:, :8].astype(int) - 100).max() > 10  # (which the median is)
+
+
+def test_sensor_noise_is_measured_on_the_road_not_on_the_traffic() -> None:
+    """Rush hour at start-up: vehicles cross 40 % of the frame during the warm-up.  Their differences are
+    no sensor noise; read as noise they would set MOG2's variance floor (never unlearnt) far too high."""
+    rng = np.random.default_rng(2)
+    grey = np.clip(110 + cv2.GaussianBlur(rng.normal(0, 6, (360, 640)), (0, 0), 2.0), 0, 255)
+    road = np.repeat(grey[..., None], 3, axis=2)
+    colours = rng.integers(20, 240, (400, 3))
+    det = MotionDetector()
+    for i in range(int(2.2 * FPS)):
+        frame = road + rng.normal(0, 1.5, road.shape)
+        for lane in range(4):  # four packed lanes, 36 rows each
+            for k in range(100):
+                x = 640 - 20 * i + 70 * k - 700 - 13 * lane
+                if -40 < x < 640:
+                    frame[40 + 80 * lane : 76 + 80 * lane, max(x, 0) : max(x + 40, 0)] = colours[100 * lane + k]
+        det.detect(np.clip(frame, 0, 255).astype(np.uint8), i / FPS)
+    assert 1.0 <= det.noise_sigma <= 2.2, det.noise_sigma  # the frames' noise is 1.5 grey levels

@@ -51,6 +51,10 @@ from service.types import VEHICLE_CLASSES, Detection
 
 SizeToClass = Callable[[np.ndarray, float], str]
 SETTLE_ABSORB_S = 1.5  # absorption time (s) right after the seeding
+# A pixel whose value changed by more than this between warm-up samples had a vehicle cross it (noise of
+# sigma 6, very dark or grainy video, reaches it in under one pixel in a thousand over 25 samples) ...
+MOVED_DIFF = 30
+MIN_STILL_FRACTION = 0.2  # ... and the noise is measured on the others, unless fewer than this are left
 SEED_TOL_SIGMAS = 4.0  # a seed cluster spans this many noise sigmas (plus 2 grey levels of compression shimmer)
 SHADOW_SAMPLES = 4000  # candidate pixels a frame that feed the shadow histogram while it shows no band
 LIGHTING_TOLERANCE = 0.06  # candidates within this of the whole frame's brightness ratio are lighting
@@ -383,13 +387,17 @@ class MotionDetector:
         """Sensor noise from the warm-up frames; the model's variances start from it, not from a guess.
 
         MOG2's default initial variance (15, i.e. 3.9 grey levels) is only slowly unlearnt at a 20 s time
-        constant, which hides vehicles whose colour is close to the road's; the median absolute temporal
-        difference is robust to the vehicles that pass meanwhile.
+        constant, which hides vehicles whose colour is close to the road's.  Pixels a vehicle crossed
+        during the warm-up (a difference no sensor noise makes) are left out: in dense traffic they are
+        more than a tenth of the frame and would read as noise, and a floor set that high never unlearns.
         """
         if len(stack) >= 2:
             # 90th percentile of |frame difference| = 1.645 sqrt(2) sigma for Gaussian noise; the median is
             # useless on compressed video, where most static pixels repeat exactly between frames
             d = np.abs(np.diff(stack[:, ::2, ::2].astype(np.int16), axis=0))
+            still = d.max(axis=(0, 3)) <= MOVED_DIFF  # (h, w): no vehicle crossed it
+            if still.mean() >= MIN_STILL_FRACTION:
+                d = d[:, still]
             self.noise_sigma = max(float(np.percentile(d, 90)) / (1.645 * math.sqrt(2.0)), 0.5)
         if self.algorithm == "mog2":
             var = self.noise_sigma**2
