@@ -224,9 +224,9 @@ def test_stream_clock_spaces_a_burst_by_its_stamps_and_never_goes_back() -> None
     assert (a, b) == (3000.0, pytest.approx(3000.04)) and c == pytest.approx(3000.08)
 
 
-def _frames_around_a_reconnect(camera: type, n: int) -> tuple[list, list, object]:
+def _frames_around_a_reconnect(camera: type, n: int) -> tuple[list, list, object, object]:
     """``n`` frames read as fast as they come from a fresh connection to ``camera`` (fps 25), ``n`` more after
-    it went away and came back, and the source's status at the end."""
+    it went away and came back, the source's status at the end, and the camera."""
 
     def take(src: VideoSource) -> list:
         out: list = []
@@ -243,7 +243,7 @@ def _frames_around_a_reconnect(camera: type, n: int) -> tuple[list, list, object
             cam.stop()
             wait_for(lambda: src.status().failed_opens >= 1, 10.0, "a failed reconnect")
             cam.start()
-            return first, take(src), src.status()
+            return first, take(src), src.status(), cam
     finally:
         cam.stop()
 
@@ -253,15 +253,18 @@ def _per_frame(run: list, when: str) -> list[float]:
     return [(getattr(b, when) - getattr(a, when)) / (b.index - a.index) for a, b in zip(run, run[1:], strict=False)]
 
 
-def test_rtsp_frames_keep_the_streams_spacing_through_the_opening_burst_and_a_reconnect() -> None:
-    """OpenCV hands over the frames it buffered while opening within milliseconds; their times are the
-    stream's (RTP) ones, 1/25 s apart, not their grab times (then a car 1 m on in 0.5 ms: 7200 km/h)."""
-    first, second, _ = _frames_around_a_reconnect(RtspServer, 30)
+def test_rtsp_frames_keep_the_streams_spacing_and_the_cameras_time_through_a_reconnect() -> None:
+    """OpenCV hands over the frames it buffered while opening within milliseconds.  Their grab times would
+    bunch them (a car 1 m on in 0.5 ms: 7200 km/h), and a clock anchored on the first of them ran 0.85 s
+    ahead of the camera; they are dropped, and the frames' times are the stream's (RTP) ones, 1/25 s
+    apart, on the camera's wall clock."""
+    first, second, st, cam = _frames_around_a_reconnect(RtspServer, 30)
     for run in (first, second):
         per_frame = _per_frame(run, "t")
         assert all(0.02 <= dt <= 0.08 for dt in per_frame), per_frame  # the camera's 40 ms, give or take
-        grabbed = _per_frame(run, "captured_at")
-        assert min(grabbed) < 0.01, grabbed  # (the burst was there: frames grabbed milliseconds apart)
+        ahead = [f.t - cam.sent_at[decode_counter(f.image)] for f in run]
+        assert all(-0.05 <= a <= 0.15 for a in ahead), ahead  # taken then, delivered a little later
+    assert st.dropped >= 10  # (the openings' bursts were there)
     assert second[0].t > first[-1].t  # and time goes on across the reconnect
 
 
@@ -282,7 +285,7 @@ def test_http_frames_that_come_together_are_not_handed_over_bunched() -> None:
     """The test MJPEG camera's first frames after each connect arrive within a millisecond; an idle
     consumer gets the newest of them, never two frames grabbed a millisecond apart (which carry no
     times of their own: their grab times would be all the pipeline has)."""
-    first, second, st = _frames_around_a_reconnect(MjpegServer, 20)
+    first, second, st, _ = _frames_around_a_reconnect(MjpegServer, 20)
     for run in (first, second):
         assert min(_per_frame(run, "t")) >= 0.02, _per_frame(run, "t")  # the camera's 40 ms, give or take
         assert all(f.t == f.captured_at for f in run)  # (grab times: MJPEG has none of its own)

@@ -9,8 +9,10 @@ one-frame slot:
 - files played as fast as possible hand over every frame (the reader waits for the consumer).
 
 Timestamps stay true: an RTSP frame carries the stream's own (RTP) timestamp on the wall clock's
-scale (`StreamClock`): OpenCV hands over the frames it buffered while opening, about 0.85 s of them
-within 13 ms, and their grab times would bunch them (a car 1 m on in 0.5 ms: thousands of km/h).
+scale (`StreamClock`), anchored on the first live frame of the connection: OpenCV first hands over
+the frames it buffered while opening, about 0.85 s of them within 13 ms, which are dropped (stale;
+their grab times would bunch them, a car 1 m on in 0.5 ms: thousands of km/h, and a clock anchored
+on the first of them would run 0.85 s ahead of the wall clock).
 Other live frames (HTTP MJPEG has no timestamps of its own) carry the wall-clock time they were
 grabbed; those that may begin or continue a burst wait half a frame interval in the slot for a newer
 one (`BurstGate`), so frames that came together are not handed over a millisecond apart.  Both are
@@ -50,6 +52,9 @@ log = logging.getLogger(__name__)
 SourceKind = Literal["file", "rtsp", "http"]
 SourceState = Literal["starting", "connecting", "online", "reconnecting", "stalled", "ended", "stopped", "error"]
 
+# An RTSP connection's opening burst of buffered frames is dropped for at most this long: a stream whose
+# reads never wait (one served faster than real time) is taken as it comes after that.
+OPENING_BURST_MAX_S = 3.0
 _STREAM_SCHEMES = {"rtsp": "rtsp", "rtsps": "rtsp", "rtmp": "rtsp", "http": "http", "https": "http"}
 # OPENCV_FFMPEG_CAPTURE_OPTIONS is read by OpenCV at each open; setting it for one RTSP open must
 # not race another camera's open in the same process.
@@ -483,9 +488,14 @@ class VideoSource:
             self._burst_gate.reset(nominal)
         pace: tuple[float, float] | None = None  # (monotonic s, media s) of the pass's pacing anchor
         last_ok = time.monotonic()
+        # An RTSP connection opens with the frames OpenCV buffered while probing the stream (about 0.85 s of
+        # them, read back within milliseconds): stale, and the stream clock anchored on the first of them
+        # would run that far ahead of the wall clock.  They are dropped until a read waits for its frame.
+        opening_until = last_ok + OPENING_BURST_MAX_S if self.kind == "rtsp" else -math.inf
         while self._current(gen):
             self._op_started = time.monotonic()
             ok, image = cap.read()
+            read_s = time.monotonic() - self._op_started
             if gen != self._gen:
                 return "abandoned"
             self._op_started = None
@@ -514,6 +524,12 @@ class VideoSource:
                 frame = Frame(image, self._media_index, t, self._capture_time(), self._segment)
                 self._media_index += 1
             else:
+                if read_s < 0.5 / nominal and time.monotonic() < opening_until:
+                    with self._cond:  # buffered before the first live frame: received, and dropped
+                        self._captured += 1
+                        self._dropped += 1
+                    continue
+                opening_until = -math.inf
                 t = now = self._capture_time()
                 if self._stream_clock is not None:
                     t = self._stream_clock(float(cap.get(cv2.CAP_PROP_POS_MSEC)), now, self._last_stamp)
