@@ -461,13 +461,18 @@ def test_in_a_dark_scene_shadow_candidates_are_bodies(road: float, noise: float,
         assert err < -10.0, err  # the lower body (16 px) is MOG2's shadow
 
 
+def _plain_road(rng: np.random.Generator) -> np.ndarray:
+    """A 640x360 grey road with a faint texture, float (the frames add their sensor noise to it)."""
+    grey = np.clip(110 + cv2.GaussianBlur(rng.normal(0, 6, (360, 640)), (0, 0), 2.0), 0, 255)
+    return np.repeat(grey[..., None], 3, axis=2)
+
+
 def _dense_lane_frames(seed: int):  # noqa: ANN202
     """640x360 frames of a plain road; during the 2 s warm-up a lane (rows 150-180) is packed with dark
     vehicles of many colours, 40 px long with 30 px gaps at 20 px a frame (each covers a pixel for two frames, the
     lane for 57 % of the time); after it the lane is empty but for one blue vehicle from 2.4 s on."""
     rng = np.random.default_rng(seed)
-    road = np.clip(110 + cv2.GaussianBlur(rng.normal(0, 6, (360, 640)), (0, 0), 2.0), 0, 255)
-    road = np.repeat(road[..., None], 3, axis=2)
+    road = _plain_road(rng)
     colours = rng.integers(20, 80, (200, 3))
     for i in range(int(4.0 * FPS)):
         t = i / FPS
@@ -523,8 +528,7 @@ def test_sensor_noise_is_measured_on_the_road_not_on_the_traffic() -> None:
     """Rush hour at start-up: vehicles cross 40 % of the frame during the warm-up.  Their differences are
     no sensor noise; read as noise they would set MOG2's variance floor (never unlearnt) far too high."""
     rng = np.random.default_rng(2)
-    grey = np.clip(110 + cv2.GaussianBlur(rng.normal(0, 6, (360, 640)), (0, 0), 2.0), 0, 255)
-    road = np.repeat(grey[..., None], 3, axis=2)
+    road = _plain_road(rng)
     colours = rng.integers(20, 240, (400, 3))
     det = MotionDetector()
     for i in range(int(2.2 * FPS)):
