@@ -493,9 +493,9 @@ class VideoSource:
         # would run that far ahead of the wall clock.  They are dropped until a read waits for its frame.
         opening_until = last_ok + OPENING_BURST_MAX_S if self.kind == "rtsp" else -math.inf
         while self._current(gen):
-            self._op_started = time.monotonic()
+            self._op_started = started = time.monotonic()  # (the watchdog may clear the attribute)
             ok, image = cap.read()
-            read_s = time.monotonic() - self._op_started
+            read_s = time.monotonic() - started
             if gen != self._gen:
                 return "abandoned"
             self._op_started = None

@@ -55,6 +55,7 @@ SETTLE_ABSORB_S = 1.5  # absorption time (s) right after the seeding
 # sigma 6, very dark or grainy video, reaches it in under one pixel in a thousand over 25 samples) ...
 MOVED_DIFF = 30
 MIN_STILL_FRACTION = 0.2  # ... and the noise is measured on the others, unless fewer than this are left
+SEED_CHUNK_VALUES = 1 << 25  # int16 sample differences held at once by the seed's clustering (64 MiB)
 SEED_TOL_SIGMAS = 4.0  # a seed cluster spans this many noise sigmas (plus 2 grey levels of compression shimmer)
 SHADOW_SAMPLES = 4000  # candidate pixels a frame that feed the shadow histogram while it shows no band
 LIGHTING_TOLERANCE = 0.06  # candidates within this of the whole frame's brightness ratio are lighting
@@ -121,15 +122,18 @@ def _seed_u8(stack: np.ndarray, tol: float) -> np.ndarray:
     ys, xs = np.nonzero(near * 2 < n)
     if len(ys) == 0:
         return med
-    px = stack[:, ys, xs].astype(np.int16)  # (N, K, 3)
-    close = np.abs(px[:, None] - px[None]).max(axis=-1) <= tol  # (N, N, K)
-    best = np.argmax(close.sum(axis=1), axis=0)  # (K,) the sample with the most neighbours
-    members = close[best, :, np.arange(len(best))].T  # (N, K)
-    count = members.sum(axis=0)
-    mean = (px * members[..., None]).sum(axis=0) / count[:, None]
-    ok = count > near[ys, xs]  # a cluster larger than the median's, else the median stays
     seed = med.copy()
-    seed[ys[ok], xs[ok]] = np.round(mean[ok]).astype(np.uint8)
+    step = max(1, SEED_CHUNK_VALUES // (n * n * 3))  # pixels a pass: all pairs of samples of each at once
+    for a in range(0, len(ys), step):
+        y, x = ys[a : a + step], xs[a : a + step]
+        px = stack[:, y, x].astype(np.int16)  # (N, K, 3)
+        close = np.abs(px[:, None] - px[None]).max(axis=-1) <= tol  # (N, N, K)
+        best = np.argmax(close.sum(axis=1), axis=0)  # (K,) the sample with the most neighbours
+        members = close[best, :, np.arange(len(best))].T  # (N, K)
+        count = members.sum(axis=0)
+        mean = (px * members[..., None]).sum(axis=0) / count[:, None]
+        ok = count > near[y, x]  # a cluster larger than the median's, else the median stays
+        seed[y[ok], x[ok]] = np.round(mean[ok]).astype(np.uint8)
     return seed
 
 
