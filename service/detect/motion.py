@@ -118,7 +118,10 @@ def _seed_u8(stack: np.ndarray, tol: float) -> np.ndarray:
     median is a mixture of vehicles' colours (a ghost the detector would merge passing vehicles with)."""
     med = _median_u8(stack)
     n = len(stack)
-    near = (np.abs(stack.astype(np.int16) - med).max(axis=-1) <= tol).sum(axis=0)  # (H, W)
+    near = np.zeros(med.shape[:2], dtype=np.int32)  # (H, W) samples within tol of the median, every channel
+    for sample in stack:  # (one frame at a time in uint8: a whole-stack int16 difference costs 5x as long)
+        d = cv2.absdiff(sample, med)
+        near += np.maximum(np.maximum(d[..., 0], d[..., 1]), d[..., 2]) <= tol
     ys, xs = np.nonzero(near * 2 < n)
     if len(ys) == 0:
         return med
