@@ -70,6 +70,7 @@ class MjpegServer:
         self.connections = 0
         self.sent = 0
         self._counter = 0
+        self.sent_at: dict[int, float] = {}  # frame number -> wall-clock time it was taken
         self._lock = threading.Lock()
         self._stalled_upto = 0  # connections numbered up to this stay open but send nothing
         self._alive = threading.Event()
@@ -85,6 +86,7 @@ class MjpegServer:
         with self._lock:
             n = self._counter
             self._counter += 1
+            self.sent_at[n] = time.time()  # wall clock: when frame n was taken, for the receivers' times
         ok, buf = cv2.imencode(".jpg", encode_counter(n, self.level), [cv2.IMWRITE_JPEG_QUALITY, 90])
         assert ok
         return buf.tobytes()

@@ -285,10 +285,12 @@ def test_http_frames_that_come_together_are_not_handed_over_bunched() -> None:
     """The test MJPEG camera's first frames after each connect arrive within a millisecond; an idle
     consumer gets the newest of them, never two frames grabbed a millisecond apart (which carry no
     times of their own: their grab times would be all the pipeline has)."""
-    first, second, st, _ = _frames_around_a_reconnect(MjpegServer, 20)
+    first, second, st, cam = _frames_around_a_reconnect(MjpegServer, 20)
     for run in (first, second):
         assert min(_per_frame(run, "t")) >= 0.02, _per_frame(run, "t")  # the camera's 40 ms, give or take
         assert all(f.t == f.captured_at for f in run)  # (grab times: MJPEG has none of its own)
+        ahead = [f.t - cam.sent_at[decode_counter(f.image)] for f in run]
+        assert all(-0.05 <= a <= 0.15 for a in ahead), ahead  # (its opening buffers a frame or two, not 0.85 s)
     assert st.dropped >= 2  # the bunched ones replaced in the slot before anyone took them
 
 

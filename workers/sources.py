@@ -120,8 +120,9 @@ class SourceStatus:
 class StreamClock:
     """Live frames' times from the stream's own timestamps, on the wall clock's scale.
 
-    The first frame of a connection is stamped with its grab time; each later one with that plus
-    how far its stream timestamp moved on.  A frame whose timestamp is missing or does not move
+    The first frame of a connection handed to it (the first live one: `VideoSource` drops the opening
+    burst) is stamped with its grab time; each later one with that plus how far its stream timestamp
+    moved on.  A frame whose timestamp is missing or does not move
     forward (the first frames of a connection may all say 0) comes one nominal interval after the
     last, or at its grab time if that is later: frames handed over together are never bunched.
     Should the stream's time drift from the grab times by more than ``max_skew_s`` (a camera clock

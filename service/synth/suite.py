@@ -37,7 +37,7 @@ class SuiteEntry:
 
     @property
     def camera_params(self) -> dict:
-        return {**CAMERAS, **HOLDOUT_CAMERAS}[self.camera]
+        return _ALL_CAMERAS[self.camera]
 
     def spec(self, width: int = 1920, height: int = 1080, fps: float = 25.0) -> SceneSpec:
         return make_scene(
@@ -77,6 +77,8 @@ HOLDOUT_CAMERAS: dict[str, dict] = {
     "tower_tele": {"height_m": 18.0, "pitch_deg": 12.0, "yaw_deg": -8.0, "roll_deg": 0.0, "fov_deg": 38.0},
     "mast_oblique": {"height_m": 11.0, "pitch_deg": 20.0, "yaw_deg": -50.0, "roll_deg": 1.5, "fov_deg": 72.0},
 }
+
+_ALL_CAMERAS = {**CAMERAS, **HOLDOUT_CAMERAS}
 
 HOLDOUT: tuple[SuiteEntry, ...] = (
     SuiteEntry("steady_overpass", "steady", "overpass_along", 101, 20.0),
