@@ -91,6 +91,8 @@ class SceneScore:
     dist_across: list[float] = field(default_factory=list)
     dist_along_abs: list[float] = field(default_factory=list)
     dist_across_abs: list[float] = field(default_factory=list)
+    # The counted vehicles no track recalled, and why (`_missed`): the first thing to read when recall drops.
+    missed: list[dict] = field(default_factory=list)
     crashes: list[dict] = field(default_factory=list)
     stopped: list[dict] = field(default_factory=list)
     false_crash_alerts: int = 0
@@ -202,6 +204,7 @@ def score_scene(truth_dir: str | Path, analyze_dir: str | Path) -> SceneScore:
     pair_count: dict[tuple[int, int], int] = defaultdict(int)
     track_frames: dict[int, list[int]] = defaultdict(list)
     matches: list[tuple[int, dict, int, int]] = []  # (frame, est vehicle, truth id, truth index)
+    near: dict[int, set[int]] = defaultdict(set)  # frames where some estimate lay within the gate of a vehicle
     for st in states:
         f = st["frame"]
         if st.get("danger_max") is not None:
@@ -217,6 +220,8 @@ def score_scene(truth_dir: str | Path, analyze_dir: str | Path) -> SceneScore:
         tp = np.array([[by_id[i].x_m[present[i]], by_id[i].y_m[present[i]]] for i in tids])
         ep = np.array([[e["x_m"], e["y_m"]] for e in est])
         d = np.linalg.norm(ep[:, None, :] - tp[None, :, :], axis=2)
+        for b in np.nonzero((d <= MATCH_GATE_M).any(axis=0))[0].tolist():
+            near[tids[b]].add(f)
         r, c = linear_sum_assignment(np.where(d <= MATCH_GATE_M, d, 1e6))
         for a, b in zip(r.tolist(), c.tolist(), strict=True):
             if d[a, b] <= MATCH_GATE_M:
@@ -255,6 +260,14 @@ def score_scene(truth_dir: str | Path, analyze_dir: str | Path) -> SceneScore:
         r, c = linear_sum_assignment(-iou)
         ok = iou[r, c] >= IOU_MIN
         sc.n_recalled = int(ok.sum())
+        recalled = {counted[b] for b in c[ok].tolist()}
+        sc.missed = [
+            _missed(by_id[vid], visible[vid], near[vid], {tid: iou[a, b] for a, tid in enumerate(tracks)})
+            for b, vid in enumerate(counted)
+            if vid not in recalled
+        ]
+    elif counted:
+        sc.missed = [_missed(by_id[vid], visible[vid], near[vid], {}) for vid in counted]
     sc.n_tracks_matched = sum(1 for tid in tracks if tid in owner)
     vehicles_tracks: dict[int, set[int]] = defaultdict(set)
     for tid, (vid, _) in owner.items():
@@ -388,6 +401,29 @@ def score_scene(truth_dir: str | Path, analyze_dir: str | Path) -> SceneScore:
             }
         )
     return sc
+
+
+def _missed(v: VehicleTruth, visible: set[int], near: set[int], cover: dict[int, float]) -> dict:
+    """Why vehicle ``v`` was not recalled.  ``not_estimated``: for most of its measurable frames
+    (``visible``) no estimate lay within the gate of it (not detected, merged with another vehicle into one
+    box placed between them, or not measured): the detector's or the measurement's miss.  ``fragmented``:
+    estimates were there, but no one track was paired with it for half of its measurable time (split
+    between tracks, handed to a neighbour's track, or its track recalled another vehicle): the tracker's.
+    ``cover``: the fraction of its measurable frames each track was paired with it."""
+    frames = sorted(visible)
+    k0, k1 = v.frame.index(frames[0]), v.frame.index(frames[-1])
+    near_frac = len(near & visible) / len(visible)
+    best = sorted(((round(float(x), 3), tid) for tid, x in cover.items() if x > 0), reverse=True)[:3]
+    return {
+        "id": v.id,
+        "kind": v.kind,
+        "frames": [frames[0], frames[-1]],
+        "measurable_frames": len(frames),
+        "x_m": [round(v.x_m[k0], 1), round(v.x_m[k1], 1)],
+        "near_fraction": round(near_frac, 3),
+        "tracks": [{"id": tid, "cover": x} for x, tid in best],
+        "reason": "not_estimated" if near_frac < IOU_MIN else "fragmented",
+    }
 
 
 def seen_during(v: VehicleTruth, t0: float, t1: float, whole: bool = True) -> bool:
@@ -530,6 +566,7 @@ def summarise(scores: list[SceneScore]) -> dict:
     hours_steady = sum(s.duration_s for s in steady) / 3600.0
     hours = sum(s.duration_s for s in scores) / 3600.0
     leads = [c["lead_time_s"] for c in crashes if c["lead_time_s"] is not None]
+    missed = [m for s in scores for m in s.missed]
     return {
         "scenes": [s.scene for s in scores],
         "vehicle_recall": (sum(s.n_recalled for s in scores) / n_truth) if n_truth else None,
@@ -566,6 +603,9 @@ def summarise(scores: list[SceneScore]) -> dict:
         "false_crash_alerts_per_hour_steady": (sum(s.false_crash_alerts for s in steady) / hours_steady)
         if hours_steady
         else None,
+        "missed": len(missed),
+        "missed_not_estimated": sum(m["reason"] == "not_estimated" for m in missed),
+        "missed_fragmented": sum(m["reason"] == "fragmented" for m in missed),
         "stopped_vehicles": len(stopped),
         "stopped_reported_within_5s": sum(1 for x in stopped if _reported_in_time(x)),
         "stopped_in_view": sum(x["in_view"] for x in stopped),
@@ -580,6 +620,7 @@ def summarise(scores: list[SceneScore]) -> dict:
                 "crashes": s.crashes,
                 "stopped": s.stopped,
                 "false_crash_alerts": s.false_crash_alerts,
+                "missed": s.missed,
             }
             for s in scores
         ],
@@ -677,6 +718,9 @@ def markdown_table(summary: dict) -> str:
         f"Stopped vehicles reported within 5 s: {s['stopped_reported_within_5s']}/{s['stopped_vehicles']} "
         f"({s['stopped_in_view_reported_within_5s']} of the {s['stopped_in_view']} in the picture while they stood). "
         f"Id switches: {s['id_switches']}. "
+        f"Vehicles missed: {s['missed']}, {s['missed_not_estimated']} of them with no estimate near them for half "
+        f"their measurable time, {s['missed_fragmented']} near an estimate but on no one track for half of it "
+        f"(eval.json lists them per scene). "
         f"Conflicts: {s['conflicts']}, {s['conflicts_confirmed']} of them between vehicles in conflict in the truth "
         f"(TTC, DRAC or PET past the default thresholds within {CONFLICT_WINDOW_S:g} s). "
         f"Vehicles at a steady speed (true std < {STEADY_SPEED_STD_KMH:g} km/h): speed per car "

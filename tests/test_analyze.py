@@ -229,6 +229,46 @@ def test_eval_confirms_a_conflict_only_between_vehicles_in_conflict_in_the_truth
     assert not truth_conflict(far[0], far[1], far[2], truth.fps, cfg)
 
 
+def test_eval_lists_the_missed_vehicles_and_why(tmp_path: Path, rear_end: tuple[Path, Path]) -> None:
+    """An analysis that reports every vehicle of the truth exactly, but one never, and another under a new
+    track id every 10 frames, misses just those two: the first with no estimate near it, the second
+    estimated all along but on no one track for half its measurable time."""
+    from service.evaluation import score_scene, summarise
+    from service.synth.truth import load_truth
+
+    scene, _ = rear_end
+    truth = load_truth(scene)
+    long_lived = sorted(truth.vehicles, key=lambda v: -len(v.frame))
+    gone, split = long_lived[0], long_lived[1]
+    frames: dict[int, list[dict]] = {}
+    for v in truth.vehicles:
+        if v.id == gone.id:
+            continue
+        for k, f in enumerate(v.frame):
+            tid = 10_000 + 100 * v.id + k // 10 if v.id == split.id else v.id
+            e = {"id": tid, "x_m": v.x_m[k], "y_m": v.y_m[k], "speed_kmh": v.speed_kmh[k]}
+            frames.setdefault(f, []).append(e)
+    out = tmp_path / "two_missed"
+    out.mkdir()
+    n = round(truth.duration_s * truth.fps)
+    with (out / "states.jsonl").open("w") as fh:
+        for f in range(n):
+            fh.write(json.dumps({"frame": f, "t": f / truth.fps, "vehicles": frames.get(f, [])}) + "\n")
+    (out / "alerts.jsonl").write_text("")
+    sc = score_scene(scene, out)
+    assert sc.n_truth - sc.n_recalled == 2
+    why = {m["id"]: m for m in sc.missed}
+    assert set(why) == {gone.id, split.id}
+    assert why[gone.id]["reason"] == "not_estimated" and why[gone.id]["near_fraction"] == 0.0
+    assert why[gone.id]["tracks"] == []
+    assert why[split.id]["reason"] == "fragmented" and why[split.id]["near_fraction"] == 1.0
+    assert 1 <= len(why[split.id]["tracks"]) <= 3 and all(t["cover"] < 0.5 for t in why[split.id]["tracks"])
+    assert why[split.id]["measurable_frames"] >= 10 and why[split.id]["frames"][0] <= why[split.id]["frames"][1]
+    s = summarise([sc])
+    assert (s["missed"], s["missed_not_estimated"], s["missed_fragmented"]) == (2, 1, 1)
+    assert s["per_scene"][0]["missed"] == sc.missed
+
+
 def _far_pair(truth: SceneTruth) -> tuple[VehicleTruth, VehicleTruth, float]:
     """Two vehicles that share frames but never come within 40 m of each other, and a time they share."""
     for v in truth.vehicles:
