@@ -207,6 +207,9 @@ def test_factory_and_options() -> None:
         MotionDetector(algorithm="gmg")
     with pytest.raises(DetectorError, match="smooth_px must be a number of work pixels >= 0, got -1"):
         make_detector("motion", smooth_px=-1)
+    for bad in (-0.5, float("nan"), 4.0):
+        with pytest.raises(DetectorError, match=r"inset_px must be a number of full-resolution pixels in \[0, 3\]"):
+            make_detector("motion", inset_px=bad)
 
 
 # -- the synthetic world ------------------------------------------------------------------------------------
@@ -247,6 +250,48 @@ def _score_synth(det: MotionDetector, video: Path, truth) -> Score:
         f += 1
     cap.release()
     return sc
+
+
+def _reach(det: MotionDetector, video: Path, truth) -> tuple[float, float]:
+    """Median px by which the detected boxes of isolated, fully visible vehicles reach above (top) and below
+    (bottom) the hull of their true 3D box corners."""
+    cap = cv2.VideoCapture(str(video))
+    top, bottom = [], []
+    f = 0
+    while True:
+        ok, frame = cap.read()
+        if not ok:
+            break
+        dets = det.detect(frame, f / truth.fps)
+        if f / truth.fps >= det.warmup_s + 2.5 and dets:
+            rows = [
+                (np.asarray(v.box3d_px[k]), np.asarray(v.image_box[k]))
+                for v in truth.vehicles
+                for k in [v.index_of(f)]
+                if k is not None and v.fully_visible[k] and v.box3d_px[k] is not None
+            ]
+            boxes = np.array([d.box for d in dets], dtype=np.float64)
+            alone = (box_iou(boxes, boxes) > 0).sum(axis=1) == 1  # a blob touching no other blob
+            for d, lone in zip(dets, alone, strict=True):
+                hit = [h for h, b in rows if box_iou(np.asarray(d.box)[None], b[None])[0, 0] > 0]
+                if lone and len(hit) == 1:  # ... and one vehicle only
+                    top.append(float(hit[0][:, 1].min() - d.box[1]))
+                    bottom.append(float(d.box[3] - hit[0][:, 1].max()))
+        f += 1
+    cap.release()
+    assert len(top) > 100
+    return float(np.median(top)), float(np.median(bottom))
+
+
+def test_outlines_are_inset_by_the_reach_of_the_edges_blur(synth_world) -> None:
+    """Blobs reach beyond their vehicle where the blurred edge still differs from the road; `inset_px`
+    takes that much off every outline (its tangents are the 3D box's)."""
+    out, truth = synth_world
+    raw = _reach(MotionDetector(inset_px=0.0), out / "video.mp4", truth)
+    inset = _reach(MotionDetector(), out / "video.mp4", truth)
+    assert raw[0] > 0.5 and raw[1] > 0.5  # beyond the silhouette, above and below (1.5 px here)
+    for r, i in zip(raw, inset, strict=True):
+        assert 0.3 <= r - i <= 0.7  # 0.5 px less
 
 
 def test_synthetic_world_scene(synth_world) -> None:
@@ -359,6 +404,29 @@ def test_smoothing_brings_an_outlines_extremes_back_to_the_object() -> None:
     # too short for the kernel, or no smoothing: the outline as it was
     tri = np.array([[0.0, 0.0], [4.0, 0.0], [0.0, 3.0]])
     assert np.array_equal(smooth_closed(tri, 1.0), tri) and np.array_equal(smooth_closed(pts, 0.0), pts)
+
+
+def test_inset_moves_every_point_inwards_along_the_outline_normal() -> None:
+    from service.detect.motion import inset_outline
+
+    ang = np.linspace(0.0, 2.0 * np.pi, 400, endpoint=False)
+    circle = np.stack([50.0 + 20.0 * np.cos(ang), 40.0 + 20.0 * np.sin(ang)], axis=1)
+    for pts in (circle, circle[::-1]):  # either winding
+        got = inset_outline(pts, 0.5)
+        assert np.allclose(np.hypot(got[:, 0] - 50.0, got[:, 1] - 40.0), 19.5, atol=1e-3)
+    square = np.array(
+        [[0.0, 0.0], [5.0, 0.0], [10.0, 0.0], [10.0, 5.0], [10.0, 10.0], [5.0, 10.0], [0.0, 10.0], [0.0, 5.0]]
+    )
+    got = inset_outline(square, 1.0)
+    assert np.allclose(got[1::2], [[5.0, 1.0], [9.0, 5.0], [5.0, 9.0], [1.0, 5.0]])  # mid-sides: 1 px in
+    assert np.allclose(got[0], [np.sqrt(0.5), np.sqrt(0.5)])  # a corner: 1 px along its bisector
+    for same in (square[:2], np.array([[0.0, 0.0], [1.0, 1.0], [2.0, 2.0]])):  # too few points, no area
+        assert np.array_equal(inset_outline(same, 1.0), same)
+    assert np.array_equal(inset_outline(square, 0.0), square)
+    # along the frame's edge (x = 0, y = 0) a corner's oblique normal never takes a point out of the outline's box
+    edge = np.array([[0.0, 0.0], [0.0, 6.0], [1.0, 7.0], [4.0, 4.0], [5.0, 0.0]])
+    got = inset_outline(edge, 1.0)
+    assert (got >= edge.min(axis=0)).all() and (got <= edge.max(axis=0)).all()
 
 
 def _faint_scene(n_frames: int, seed: int):  # noqa: ANN202

@@ -15,7 +15,7 @@ from service.calibration_file import load_calibration
 from service.gaps import quad_distance
 from service.geometry import image_to_road
 from service.synth import SCENES, SceneError, load_truth, make_scene, render_scene
-from service.synth.suite import CAMERAS, HOLDOUT, HOLDOUT_CAMERAS, SUITE
+from service.synth.suite import CAMERAS, HOLDOUT, HOLDOUT_CAMERAS, RETIRED_HOLDOUT_SEEDS, SUITE
 from service.synth.truth import SceneTruth
 
 SMALL = {"width": 320, "height": 180}
@@ -329,6 +329,7 @@ def test_holdout_suite_is_other_cameras_and_seeds_of_every_scene_type() -> None:
     assert not {e.camera for e in HOLDOUT} & set(CAMERAS)  # no development camera ...
     assert not {tuple(c.values()) for c in HOLDOUT_CAMERAS.values()} & {tuple(c.values()) for c in CAMERAS.values()}
     assert not {e.seed for e in HOLDOUT} & {e.seed for e in SUITE}  # ... and no development seed
+    assert not {e.seed for e in HOLDOUT} & set(RETIRED_HOLDOUT_SEEDS)  # nor one a decision was taken on
     assert not {e.name for e in HOLDOUT} & {e.name for e in SUITE}  # its results never mix with the suite's
     cams = list(HOLDOUT_CAMERAS.values())
     assert len({c["height_m"] for c in cams}) == len(cams) and len({c["yaw_deg"] > 0 for c in cams}) == 2
@@ -339,9 +340,10 @@ def test_holdout_suite_is_other_cameras_and_seeds_of_every_scene_type() -> None:
 def test_holdout_is_rendered_on_request(tmp_path: Path) -> None:
     from service.synth.suite import render_suite
 
-    rows = render_suite(tmp_path, only=["steady_tower"], width=160, height=90, progress=False, holdout=True)
-    assert [r["name"] for r in rows] == ["steady_tower"] and rows[0]["camera_params"] == HOLDOUT_CAMERAS["tower_tele"]
-    assert (tmp_path / "steady_tower" / "truth.json").exists()
+    rows = render_suite(tmp_path, only=["steady_bridgeback"], width=160, height=90, progress=False, holdout=True)
+    assert [r["name"] for r in rows] == ["steady_bridgeback"]
+    assert rows[0]["camera_params"] == HOLDOUT_CAMERAS["bridge_back"]
+    assert (tmp_path / "steady_bridgeback" / "truth.json").exists()
     with pytest.raises(ValueError, match="unknown suite scene"):
         render_suite(tmp_path, only=["steady_gantry"], holdout=True)  # a development scene is not held out
 

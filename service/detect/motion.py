@@ -17,7 +17,14 @@ The smoothing matters to the 3D box: its tangents touch an outline's most extrem
 pixel outline those are the outermost of its staircase and noise.  Against the hull of the true box corners
 in two synthetic-world scenes, for vehicles under 40 px tall at 1080p, the raw outlines' top lies 1.1-1.2 px
 above the vehicle and their bottom 0.9-1.0 px below it, the smoothed ones' 0.8 and 0.6-0.7 px; far away a
-pixel is a metre of road.
+pixel is a metre of road.  What remains is the edge's blur: pixels just outside a blurred edge (optics,
+compression, anti-aliasing) still differ from the background by more than MOG2's threshold, the more so
+the higher the contrast, so a blob reaches beyond its vehicle; each outline is therefore moved inwards
+by `inset_px` full-resolution pixels along its normal (`inset_outline`).  On the development suite's lone
+vehicles the smoothed outlines' top lay 0.6-1.5 px above the true silhouette and their bottom 0.5-1.8 px
+below it (medians by distance, `bench/detectors.py`-style comparison against the box corners' hull);
+0.5 px takes off half the smallest of those: the reach varies with contrast and blur, and an inset of
+1.5 px already cuts small blobs apart.
 
 Optionally (`refine=True`) each outline is redrawn at full resolution inside its box: the frame is compared
 with the model's background image (upsampled) and shadow-coloured pixels (darker than the background by a
@@ -166,6 +173,25 @@ def smooth_outlines(outlines: list[np.ndarray], sigma: float) -> list[np.ndarray
     return pts
 
 
+def inset_outline(pts: np.ndarray, px: float) -> np.ndarray:
+    """Closed outline ``pts`` (N, 2) with every point moved ``px`` inwards along the outline's normal there
+    (the perpendicular of the chord between its two neighbours; either winding), never beyond the outline's
+    bounding box.  Fewer than three points, a degenerate (zero-area) outline or ``px`` 0: returned as it is."""
+    p = np.asarray(pts, dtype=np.float64).reshape(-1, 2)
+    if px == 0.0 or len(p) < 3:
+        return p
+    x, y = p[:, 0], p[:, 1]
+    area2 = float(np.dot(x, np.roll(y, -1)) - np.dot(np.roll(x, -1), y))  # twice the signed area
+    if area2 == 0.0:
+        return p
+    chord = np.roll(p, -1, axis=0) - np.roll(p, 1, axis=0)
+    normal = np.stack([chord[:, 1], -chord[:, 0]], axis=1)  # inwards for a positive signed area (y down)
+    length = np.hypot(normal[:, 0], normal[:, 1])[:, None]
+    unit = np.divide(normal, length, out=np.zeros_like(normal), where=length > 0)
+    # (Within the outline's own bounds: where it runs along the frame's edge, a corner's normal is oblique.)
+    return np.clip(p - math.copysign(px, area2) * unit, p.min(axis=0), p.max(axis=0))
+
+
 def _channel_sum(pixels: np.ndarray) -> np.ndarray:
     """B + G + R + 3 of uint8 pixels (..., 3) as float32, the terms of the shadow ratio (exact: small integers)."""
     p = pixels.astype(np.float32)
@@ -294,6 +320,7 @@ class MotionDetector:
         min_extent: float = 0.3,
         smooth_px: float = 1.0,
         part_score: float = 0.3,
+        inset_px: float = 0.5,
     ) -> None:
         if algorithm not in ("mog2", "knn"):
             raise DetectorError(f"motion algorithm must be 'mog2' or 'knn', got {algorithm!r}")
@@ -305,6 +332,8 @@ class MotionDetector:
             )
         if not (math.isfinite(smooth_px) and smooth_px >= 0):
             raise DetectorError(f"smooth_px must be a number of work pixels >= 0, got {smooth_px}")
+        if not (math.isfinite(inset_px) and 0 <= inset_px <= 3):
+            raise DetectorError(f"inset_px must be a number of full-resolution pixels in [0, 3], got {inset_px}")
         if default_class not in VEHICLE_CLASSES:
             raise DetectorError(f"default_class must be one of {VEHICLE_CLASSES}, got {default_class!r}")
         self.work_width = int(work_width)
@@ -329,6 +358,7 @@ class MotionDetector:
         self.min_solidity = float(min_solidity)
         self.min_extent = float(min_extent)
         self.smooth_px = float(smooth_px)
+        self.inset_px = float(inset_px)
         if not 0.0 <= part_score <= 1.0:
             raise DetectorError(f"part_score must be in [0, 1], got {part_score}")
         self.part_score = float(part_score)
@@ -630,9 +660,10 @@ class MotionDetector:
         return cls
 
     def _make(self, contour: np.ndarray, area: float) -> Detection:
-        box = np.array([contour[:, 0].min(), contour[:, 1].min(), contour[:, 0].max(), contour[:, 1].max()])
         hull_area = float(cv2.contourArea(cv2.convexHull(contour.astype(np.float32))))
         score = float(np.clip(area / hull_area, 0.0, 1.0)) if hull_area > 0 else 0.0  # solidity: blobs, not noise
+        contour = inset_outline(contour, self.inset_px)  # (the blob's own shape is what the solidity judges)
+        box = np.array([contour[:, 0].min(), contour[:, 1].min(), contour[:, 0].max(), contour[:, 1].max()])
         return Detection(box=box, score=score, cls=self._classify(box, area), contour=contour)
 
     def _coarse(self, c: np.ndarray, smoothed: np.ndarray, sx: float, sy: float) -> Detection:

@@ -71,28 +71,32 @@ SUITE: tuple[SuiteEntry, ...] = (
 # The held-out suite: the same six scene types on cameras and seeds that no development decision has
 # seen (crashcast's defaults were chosen on SUITE).  Its figures say how the method carries over to
 # cameras it was not tuned on; run it rarely and never tune against it, or it stops saying that.
+# This is the second one (2026-12-17).  The first (seeds 101-112, on an overpass 6 degrees off the road's
+# axis, a 5.5 m pole, an 18 m tower with a 38 degree lens and an oblique 11 m mast) was used to choose the
+# motion detector's `inset_px`, so it no longer holds anything out; its seeds are retired.
 HOLDOUT_CAMERAS: dict[str, dict] = {
-    "overpass_along": {"height_m": 9.0, "pitch_deg": 16.0, "yaw_deg": 6.0, "roll_deg": 0.5, "fov_deg": 55.0},
-    "pole_low_left": {"height_m": 5.5, "pitch_deg": 7.0, "yaw_deg": 35.0, "roll_deg": -1.0, "fov_deg": 65.0},
-    "tower_tele": {"height_m": 18.0, "pitch_deg": 12.0, "yaw_deg": -8.0, "roll_deg": 0.0, "fov_deg": 38.0},
-    "mast_oblique": {"height_m": 11.0, "pitch_deg": 20.0, "yaw_deg": -50.0, "roll_deg": 1.5, "fov_deg": 72.0},
+    "gantry_right": {"height_m": 12.5, "pitch_deg": 16.0, "yaw_deg": -20.0, "roll_deg": 0.8, "fov_deg": 58.0},
+    "pole_mid_wide": {"height_m": 8.0, "pitch_deg": 9.0, "yaw_deg": 28.0, "roll_deg": -1.5, "fov_deg": 76.0},
+    "bridge_back": {"height_m": 10.5, "pitch_deg": 13.0, "yaw_deg": 172.0, "roll_deg": -0.5, "fov_deg": 48.0},
+    "mast_narrow": {"height_m": 16.5, "pitch_deg": 21.0, "yaw_deg": -38.0, "roll_deg": 1.0, "fov_deg": 44.0},
 }
+RETIRED_HOLDOUT_SEEDS: tuple[int, ...] = tuple(range(101, 113))
 
 _ALL_CAMERAS = {**CAMERAS, **HOLDOUT_CAMERAS}
 
 HOLDOUT: tuple[SuiteEntry, ...] = (
-    SuiteEntry("steady_overpass", "steady", "overpass_along", 101, 20.0),
-    SuiteEntry("steady_tower", "steady", "tower_tele", 102, 20.0),
-    SuiteEntry("following_oblique", "following", "mast_oblique", 103, 20.0),
-    SuiteEntry("rear_end_lowleft_going", "rear_end", "pole_low_left", 104, 20.0),
-    SuiteEntry("rear_end_overpass_coming", "rear_end", "overpass_along", 105, 20.0, (("event_heading", "coming"),)),
-    SuiteEntry("rear_end_tower_going", "rear_end", "tower_tele", 106, 20.0),
-    SuiteEntry("sideswipe_oblique_coming", "sideswipe", "mast_oblique", 107, 20.0, (("event_heading", "coming"),)),
-    SuiteEntry("sideswipe_lowleft_going", "sideswipe", "pole_low_left", 108, 20.0, (("event_heading", "going"),)),
-    SuiteEntry("stopped_tower_coming", "stopped", "tower_tele", 109, 25.0, (("event_heading", "coming"),)),
-    SuiteEntry("stopped_oblique_going", "stopped", "mast_oblique", 110, 25.0),
-    SuiteEntry("lowlight_overpass", "lowlight", "overpass_along", 111, 20.0),
-    SuiteEntry("lowlight_lowleft", "lowlight", "pole_low_left", 112, 15.0),
+    SuiteEntry("steady_gantryright", "steady", "gantry_right", 201, 20.0),
+    SuiteEntry("steady_bridgeback", "steady", "bridge_back", 202, 20.0),
+    SuiteEntry("following_polemid", "following", "pole_mid_wide", 203, 20.0),
+    SuiteEntry("rear_end_mastnarrow_going", "rear_end", "mast_narrow", 204, 20.0),
+    SuiteEntry("rear_end_gantryright_coming", "rear_end", "gantry_right", 205, 20.0, (("event_heading", "coming"),)),
+    SuiteEntry("rear_end_polemid_going", "rear_end", "pole_mid_wide", 206, 20.0),
+    SuiteEntry("sideswipe_bridgeback_coming", "sideswipe", "bridge_back", 207, 20.0, (("event_heading", "coming"),)),
+    SuiteEntry("sideswipe_mastnarrow_going", "sideswipe", "mast_narrow", 208, 20.0, (("event_heading", "going"),)),
+    SuiteEntry("stopped_polemid_coming", "stopped", "pole_mid_wide", 209, 25.0, (("event_heading", "coming"),)),
+    SuiteEntry("stopped_gantryright_going", "stopped", "gantry_right", 210, 25.0),
+    SuiteEntry("lowlight_mastnarrow", "lowlight", "mast_narrow", 211, 20.0),
+    SuiteEntry("lowlight_bridgeback", "lowlight", "bridge_back", 212, 15.0),
 )
 
 
