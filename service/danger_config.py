@@ -73,6 +73,13 @@ class DangerConfig(BaseModel):
         0.1, description="crash_predicted only between vehicles both measured within this (not coasting)"
     )
     predict_min_closing_mps: NonNeg = Field(0.3, description="crash_predicted only between vehicles closing this fast")
+    predict_max_width_m: Pos = Field(
+        3.0,
+        description="crash_predicted only between vehicles whose footprints are at most this wide across their"
+        " heading: no road vehicle is wider than 2.6 m, so a wider footprint is a blob of several or a box fitted"
+        " to part of a vehicle (a body face taken for shadow puts the box metres across the road), and a crash"
+        " predicted from it is a phantom's",
+    )
     opposite_min_deg: Annotated[float, Field(gt=90, le=180)] = Field(
         150.0, description="vehicles heading apart by more than this pass in opposite lanes ..."
     )

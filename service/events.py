@@ -771,6 +771,8 @@ class EventEngine:
                 continue
             if pr.contact_s is not None and pr.contact_s < cfg.predict_min_lead_s:
                 continue
+            if max(self._width(batch, i), self._width(batch, j)) > cfg.predict_max_width_m:
+                continue
             if pm.angle[i, j] >= cfg.opposite_min_deg and not self._paths_meet(batch, i, j):
                 continue
             key = ("crash_predicted", *pr.pair)
@@ -781,6 +783,12 @@ class EventEngine:
             m["horizon_s"] = pr.horizon_s
             m["contact_in_s"] = pr.contact_s
             self._emit(out, key, "crash_predicted", pr.pair, frame, t, pr.danger, pr.location, m)
+
+    @staticmethod
+    def _width(batch: VehicleBatch, i: int) -> float:
+        """Vehicle ``i``'s footprint extent across its heading, metres."""
+        d = batch.vel[i] / max(float(batch.speed[i]), 1e-6)
+        return float(np.ptp(batch.footprint[i] @ np.array([-d[1], d[0]])))
 
     def _paths_meet(self, batch: VehicleBatch, i: int, j: int) -> bool:
         """Whether two opposing vehicles' paths overlap laterally (else they pass in their lanes)."""

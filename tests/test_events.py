@@ -658,6 +658,27 @@ def test_no_crash_is_predicted_from_a_coasting_track():
         assert len({a.id for a in of(alerts, "crash_predicted")}) == predicted, coast  # incidents
 
 
+def test_no_crash_is_predicted_from_a_footprint_wider_than_any_vehicle():
+    """Two vehicles head-on in one lane, 60 m apart, closing at 55 m/s.  With the first one's footprint
+    12 m x 3.9 m (on a held-out camera, a truck whose lower body was taken for shadow: its 3D box fitted
+    to its upper half landed two lanes over, in the oncoming traffic), no crash is predicted: no road
+    vehicle is that wide.  With a truck's 2.5 m, or a car's, the same approach is a crash warning."""
+
+    def scene(t: float) -> list[tuple[float, ...]]:
+        return [(1, 30.0 * t, 0.0, 30.0, 0.0, 0.0, 0.0), (2, 60.0 - 25.0 * t, 0.0, -25.0, 0.0, 0.0, 0.0)]
+
+    cfg = DangerConfig()
+    for width, predicted in ((3.9, 0), (2.5, 1), (W, 1)):
+        engine = EventEngine(cfg, camera="cam1")
+        alerts: list[Alert] = []
+        for k in range(int(round(1.0 / DT))):
+            b = make_batch(scene(k * DT), n_obs=k + 1)
+            b.footprint[0] = box_footprint(b.pos[0], 12.0, width, 0.0).reshape(4, 2)
+            alerts += engine.step(k, k * DT, b)
+        assert len({a.id for a in of(alerts, "crash_predicted")}) == predicted, width
+    assert 2.6 < cfg.predict_max_width_m < 3.9
+
+
 def test_a_young_track_raises_no_conflict_until_its_velocity_rests_on_min_obs_fixes():
     """A track younger than `min_obs` fixes has a velocity that is still mostly its prior (on the synthetic
     suite such tracks made seven PET "crossings" on straight roads, three at 136-204 km/h): the near miss
