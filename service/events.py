@@ -697,7 +697,10 @@ class EventEngine:
                 )
                 lost = rel_kmh <= max(allowed, cfg.min_impact_dv_kmh)
             if not lost:
-                c.slow_since = None
+                # With one of the pair out of view (the wreck hidden in the other's blob, its track lost), the
+                # one left that lost little says nothing of the other: the signature waits, it is not undone.
+                if i is not None and j is not None:
+                    c.slow_since = None
                 continue
             c.slow_since = t if c.slow_since is None else c.slow_since
             if t - c.slow_since + 1e-9 >= cfg.impact_sustain_s:

@@ -135,6 +135,37 @@ def test_rear_end_contact_is_detected_once_and_updated_not_repeated():
     assert first.id.startswith("cam1:crash_detected:1-2:")
 
 
+def test_a_crash_is_detected_while_the_car_that_lost_its_speed_is_in_and_out_of_view():
+    """A follower at 25 m/s runs into a leader at 10 m/s: both move on at 7 m/s, the follower, wrecked,
+    stops within a second and the leader, pushed, goes on.  After the contact the follower, the car that
+    keeps its speed lost, is out of view every other 0.3 s (the wreck hidden in another's blob, its track
+    lost and found).  The leader alone, which lost little, says nothing about it: the impact signature
+    waits for the follower instead of starting over (on a held-out camera that reset had a crash go
+    undetected)."""
+
+    def scene(t: float) -> list[tuple[float, ...]]:
+        if t < T_CONTACT:
+            return rear_end(t)
+        tau = t - T_CONTACT
+        x2 = 24.5 + 10 * T_CONTACT + 7 * tau
+        stop = min(tau, 7 / 8)  # the follower at the leader's 7 m/s at once, then to a stop at 8 m/s2
+        x1, v1 = 25 * T_CONTACT + 7 * stop - 4 * stop**2, max(0.0, 7 - 8 * tau)
+        return [(1, x1, 0, v1, 0, -8.0 if v1 > 0 else 0.0, 0), (2, x2, 0, 7, 0, 0, 0)]
+
+    def hidden(t: float) -> bool:
+        return t > T_CONTACT + 0.2 and int((t - T_CONTACT) / 0.3) % 2 == 1
+
+    engine = EventEngine(DangerConfig(), camera="cam1")
+    alerts: list[Alert] = []
+    for k in range(int(round(6.0 / DT)) + 1):
+        t = k * DT
+        rows = [r for r in scene(t) if not (r[0] == 1 and hidden(t))]
+        alerts += engine.step(k, t, make_batch(rows, n_obs=k + 1))
+    crash = of(alerts, "crash_detected")
+    assert crash and crash[0].vehicles == [1, 2]
+    assert T_CONTACT <= crash[0].t <= T_CONTACT + 3.0
+
+
 def test_rear_end_crash_is_predicted_at_least_half_a_second_before_contact():
     alerts, _ = run(rear_end, 3.0)
     pred = of(alerts, "crash_predicted")
