@@ -77,7 +77,7 @@ class DangerConfig(BaseModel):
         3.0,
         description="crash_predicted only between vehicles whose footprints are at most this wide across their"
         " heading: no road vehicle is wider than 2.6 m, so a wider footprint is a blob of several or a box fitted"
-        " to part of a vehicle (a body face taken for shadow puts the box metres across the road), and a crash"
+        " to part of a vehicle (a body missing its lower half puts the box metres across the road), and a crash"
         " predicted from it is a phantom's",
     )
     opposite_min_deg: Annotated[float, Field(gt=90, le=180)] = Field(
