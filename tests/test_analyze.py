@@ -156,6 +156,15 @@ def test_eval_refuses_an_analysis_of_another_video(tmp_path: Path, rear_end: tup
     assert res.returncode == 2 and "does not exist" in res.stderr, res.stderr
 
 
+def _states_file(out: Path, truth: SceneTruth, frames: dict[int, list[dict]]) -> Path:
+    """A made-up analysis of ``truth``'s video in folder ``out``: its states.jsonl, one line a frame."""
+    out.mkdir()
+    with (out / "states.jsonl").open("w") as fh:
+        for f in range(round(truth.duration_s * truth.fps)):
+            fh.write(json.dumps({"frame": f, "t": f / truth.fps, "vehicles": frames.get(f, [])}) + "\n")
+    return out
+
+
 def test_eval_reports_the_signed_range_and_speed_bias(tmp_path: Path, rear_end: tuple[Path, Path]) -> None:
     """An analysis that places every vehicle 2 % too close to the camera, with footprints 0.5 m too long
     and speeds 2 % too low (what a range that shrinks by 2 % gives), is scored as exactly that."""
@@ -180,12 +189,7 @@ def test_eval_reports_the_signed_range_and_speed_bias(tmp_path: Path, rear_end: 
                     "footprint_m": fp.tolist(),
                 }
             )
-    out = tmp_path / "biased"
-    out.mkdir()
-    n = round(truth.duration_s * truth.fps)
-    with (out / "states.jsonl").open("w") as fh:
-        for f in range(n):
-            fh.write(json.dumps({"frame": f, "t": f / truth.fps, "vehicles": frames.get(f, [])}) + "\n")
+    out = _states_file(tmp_path / "biased", truth, frames)
     # two conflict alerts: the pair that crashes, 0.5 s before it does, and two vehicles 40 m or more apart
     col = truth.collisions[0]
     far = _far_pair(truth)
@@ -248,12 +252,7 @@ def test_eval_lists_the_missed_vehicles_and_why(tmp_path: Path, rear_end: tuple[
             tid = 10_000 + 100 * v.id + k // 10 if v.id == split.id else v.id
             e = {"id": tid, "x_m": v.x_m[k], "y_m": v.y_m[k], "speed_kmh": v.speed_kmh[k]}
             frames.setdefault(f, []).append(e)
-    out = tmp_path / "two_missed"
-    out.mkdir()
-    n = round(truth.duration_s * truth.fps)
-    with (out / "states.jsonl").open("w") as fh:
-        for f in range(n):
-            fh.write(json.dumps({"frame": f, "t": f / truth.fps, "vehicles": frames.get(f, [])}) + "\n")
+    out = _states_file(tmp_path / "two_missed", truth, frames)
     (out / "alerts.jsonl").write_text("")
     sc = score_scene(scene, out)
     assert sc.n_truth - sc.n_recalled == 2
