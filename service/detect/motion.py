@@ -20,11 +20,11 @@ above the vehicle and their bottom 0.9-1.0 px below it, the smoothed ones' 0.8 a
 pixel is a metre of road.  What remains is the edge's blur: pixels just outside a blurred edge (optics,
 compression, anti-aliasing) still differ from the background by more than MOG2's threshold, the more so
 the higher the contrast, so a blob reaches beyond its vehicle; each outline is therefore moved inwards
-by `inset_px` full-resolution pixels along its normal (`inset_outline`).  On the development suite's lone
-vehicles the smoothed outlines' top lay 0.6-1.5 px above the true silhouette and their bottom 0.5-1.8 px
-below it (medians by distance, `bench/detectors.py`-style comparison against the box corners' hull);
-0.5 px takes off half the smallest of those: the reach varies with contrast and blur, and an inset of
-1.5 px already cuts small blobs apart.
+by `inset_px` full-resolution pixels along its normal (`inset_outline`).  On the lone vehicles of two
+development-suite scenes the smoothed outlines' top lay 0.6-1.5 px above the hull of the true box corners
+and their bottom 0.5-1.8 px below it (medians by distance; `tests/test_detect_motion.py` measures 1.5 px on
+its scene).  0.5 px is about half of that: the reach varies with contrast and blur, 1 px lost wrecks'
+stopped-vehicle reports on a held-out camera, and 1.5 px cuts small blobs apart (README, the suite).
 
 Optionally (`refine=True`) each outline is redrawn at full resolution inside its box: the frame is compared
 with the model's background image (upsampled) and shadow-coloured pixels (darker than the background by a
