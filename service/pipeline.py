@@ -547,8 +547,10 @@ class CameraPipeline:
         """``batch`` without the unmeasured vehicles whose image box contradicts their road estimate
         (`coast_box_margin`), or whose estimate has coasted out of the range where the camera could
         measure it (a fix there would be noisier than `max_measurement_std_m`: near the horizon a box
-        grown by its size spans hundreds of metres of road, so it contradicts no estimate); each kept
-        vehicle's record gets the image point of its centre."""
+        grown by its size spans hundreds of metres of road, so it contradicts no estimate), or has grown
+        vaguer than such a fix itself (along the road, at the first horizon: a young track coasting on
+        a far blob it cannot measure, a ghost metres from any vehicle); each kept vehicle's record gets
+        the image point of its centre."""
         if not len(batch):
             return batch
         contact = road_to_image(self.cal, batch.pos)  # (a point behind the camera projects to NaN)
@@ -566,6 +568,8 @@ class CameraPipeline:
             if inside.any():  # (a NaN std, above the horizon, is out of range too)
                 std = road_noise_std(self.cal, p[inside], self.config.measurement_px)
                 inside[inside] = std[:, 0] <= self.config.max_measurement_std_m
+            if batch.pred_cov.shape[1]:  # ... and the estimate itself no vaguer than a fix that would be used
+                inside &= np.sqrt(batch.pred_cov[check, 0, 0, 0]) <= self.config.max_measurement_std_m
             if not inside.all():
                 keep = np.ones(len(batch), dtype=bool)
                 keep[check[~inside]] = False

@@ -52,8 +52,10 @@ def test_a_coasting_vehicle_the_camera_contradicts_is_not_reported(edge_stop: Pa
     # Unchecked, the track that took the stopped car's still blob coasts on the road at the other
     # car's 98 km/h, for seconds, to 100 m behind the camera.  And a far track near the horizon, whose
     # box grown by its size spans hundreds of metres of road, coasts from 217 to 370 m at 112 km/h
-    # unless an estimate beyond the range the camera can measure is not reported.  (The stopped car's
-    # track coasts only when its cut box is not measured, `measure_cut`.)
+    # unless an estimate beyond the range the camera can measure is not reported.  A young track on a far
+    # blob it cannot measure coasts at 121 m, 10-13 m from any vehicle, unless an estimate vaguer than a
+    # fix that would be used (2.5 m) is not reported: 0.16 s after its last fix it is.  (The stopped
+    # car's track coasts only when its cut box is not measured, `measure_cut`.)
     plain = PipelineConfig(coast_box_margin=None, measure_cut=False)
     unchecked = _ghost_frames(edge_stop, tmp_path / "unchecked", plain)
     assert len(unchecked) > 50 and max(d for *_, d in unchecked) > 50.0
