@@ -788,15 +788,18 @@ class EventEngine:
             self._emit(out, key, "crash_predicted", pr.pair, frame, t, pr.danger, pr.location, m)
 
     @staticmethod
-    def _width(batch: VehicleBatch, i: int) -> float:
-        """Vehicle ``i``'s footprint extent across its heading, metres."""
+    def _across(batch: VehicleBatch, i: int) -> np.ndarray:
+        """Unit vector (2,) across vehicle ``i``'s heading (zero for a vehicle standing still)."""
         d = batch.vel[i] / max(float(batch.speed[i]), 1e-6)
-        return float(np.ptp(batch.footprint[i] @ np.array([-d[1], d[0]])))
+        return np.array([-d[1], d[0]])
+
+    def _width(self, batch: VehicleBatch, i: int) -> float:
+        """Vehicle ``i``'s footprint extent across its heading, metres."""
+        return float(np.ptp(batch.footprint[i] @ self._across(batch, i)))
 
     def _paths_meet(self, batch: VehicleBatch, i: int, j: int) -> bool:
         """Whether two opposing vehicles' paths overlap laterally (else they pass in their lanes)."""
-        d = batch.vel[i] / max(float(batch.speed[i]), 1e-6)
-        normal = np.array([-d[1], d[0]])
+        normal = self._across(batch, i)
         lateral = abs(float((batch.pos[j] - batch.pos[i]) @ normal))
         half = [0.5 * float(np.ptp(batch.footprint[k] @ normal)) for k in (i, j)]
         return lateral <= half[0] + half[1] + self.cfg.opposite_lateral_margin_m
