@@ -71,32 +71,35 @@ SUITE: tuple[SuiteEntry, ...] = (
 # The held-out suite: the same six scene types on cameras and seeds that no development decision has
 # seen (crashcast's defaults were chosen on SUITE).  Its figures say how the method carries over to
 # cameras it was not tuned on; run it rarely and never tune against it, or it stops saying that.
-# This is the second one (2026-12-17).  The first (seeds 101-112, on an overpass 6 degrees off the road's
-# axis, a 5.5 m pole, an 18 m tower with a 38 degree lens and an oblique 11 m mast) was used to choose the
-# motion detector's `inset_px`, so it no longer holds anything out; its seeds are retired.
+# This is the third one (2026-12-17, second session of the day).  The first (seeds 101-112, on an
+# overpass 6 degrees off the road's axis, a 5.5 m pole, an 18 m tower with a 38 degree lens and an
+# oblique 11 m mast) was used to choose the motion detector's `inset_px`; the second (seeds 201-212, on a
+# 12.5 m gantry at -20 degrees, an 8 m pole at 28 degrees with a 76 degree lens, a 10.5 m bridge looking
+# back and a 16.5 m mast at -38 degrees) showed faults that were mended and was used to bound the turned
+# 3D boxes' lateral speed.  Neither holds anything out any more; their seeds are retired.
 HOLDOUT_CAMERAS: dict[str, dict] = {
-    "gantry_right": {"height_m": 12.5, "pitch_deg": 16.0, "yaw_deg": -20.0, "roll_deg": 0.8, "fov_deg": 58.0},
-    "pole_mid_wide": {"height_m": 8.0, "pitch_deg": 9.0, "yaw_deg": 28.0, "roll_deg": -1.5, "fov_deg": 76.0},
-    "bridge_back": {"height_m": 10.5, "pitch_deg": 13.0, "yaw_deg": 172.0, "roll_deg": -0.5, "fov_deg": 48.0},
-    "mast_narrow": {"height_m": 16.5, "pitch_deg": 21.0, "yaw_deg": -38.0, "roll_deg": 1.0, "fov_deg": 44.0},
+    "overpass_high": {"height_m": 14.0, "pitch_deg": 19.0, "yaw_deg": 8.0, "roll_deg": 0.5, "fov_deg": 52.0},
+    "pole_low_right": {"height_m": 6.5, "pitch_deg": 7.5, "yaw_deg": -24.0, "roll_deg": 1.2, "fov_deg": 72.0},
+    "bridge_back_wide": {"height_m": 9.0, "pitch_deg": 15.0, "yaw_deg": -168.0, "roll_deg": -0.8, "fov_deg": 64.0},
+    "mast_oblique": {"height_m": 13.5, "pitch_deg": 20.0, "yaw_deg": 33.0, "roll_deg": -1.2, "fov_deg": 50.0},
 }
-RETIRED_HOLDOUT_SEEDS: tuple[int, ...] = tuple(range(101, 113))
+RETIRED_HOLDOUT_SEEDS: tuple[int, ...] = (*range(101, 113), *range(201, 213))
 
 _ALL_CAMERAS = {**CAMERAS, **HOLDOUT_CAMERAS}
 
 HOLDOUT: tuple[SuiteEntry, ...] = (
-    SuiteEntry("steady_gantryright", "steady", "gantry_right", 201, 20.0),
-    SuiteEntry("steady_bridgeback", "steady", "bridge_back", 202, 20.0),
-    SuiteEntry("following_polemid", "following", "pole_mid_wide", 203, 20.0),
-    SuiteEntry("rear_end_mastnarrow_going", "rear_end", "mast_narrow", 204, 20.0),
-    SuiteEntry("rear_end_gantryright_coming", "rear_end", "gantry_right", 205, 20.0, (("event_heading", "coming"),)),
-    SuiteEntry("rear_end_polemid_going", "rear_end", "pole_mid_wide", 206, 20.0),
-    SuiteEntry("sideswipe_bridgeback_coming", "sideswipe", "bridge_back", 207, 20.0, (("event_heading", "coming"),)),
-    SuiteEntry("sideswipe_mastnarrow_going", "sideswipe", "mast_narrow", 208, 20.0, (("event_heading", "going"),)),
-    SuiteEntry("stopped_polemid_coming", "stopped", "pole_mid_wide", 209, 25.0, (("event_heading", "coming"),)),
-    SuiteEntry("stopped_gantryright_going", "stopped", "gantry_right", 210, 25.0),
-    SuiteEntry("lowlight_mastnarrow", "lowlight", "mast_narrow", 211, 20.0),
-    SuiteEntry("lowlight_bridgeback", "lowlight", "bridge_back", 212, 15.0),
+    SuiteEntry("steady_overpass", "steady", "overpass_high", 301, 20.0),
+    SuiteEntry("steady_polelow", "steady", "pole_low_right", 302, 20.0),
+    SuiteEntry("following_mastoblique", "following", "mast_oblique", 303, 20.0),
+    SuiteEntry("rear_end_overpass_going", "rear_end", "overpass_high", 304, 20.0),
+    SuiteEntry("rear_end_polelow_coming", "rear_end", "pole_low_right", 305, 20.0, (("event_heading", "coming"),)),
+    SuiteEntry("rear_end_bridgewide_going", "rear_end", "bridge_back_wide", 306, 20.0),
+    SuiteEntry("sideswipe_mastoblique_coming", "sideswipe", "mast_oblique", 307, 20.0, (("event_heading", "coming"),)),
+    SuiteEntry("sideswipe_polelow_going", "sideswipe", "pole_low_right", 308, 20.0, (("event_heading", "going"),)),
+    SuiteEntry("stopped_bridgewide_coming", "stopped", "bridge_back_wide", 309, 25.0, (("event_heading", "coming"),)),
+    SuiteEntry("stopped_overpass_going", "stopped", "overpass_high", 310, 25.0),
+    SuiteEntry("lowlight_polelow", "lowlight", "pole_low_right", 311, 20.0),
+    SuiteEntry("lowlight_bridgewide", "lowlight", "bridge_back_wide", 312, 15.0),
 )
 
 
