@@ -83,6 +83,12 @@ class KinematicsConfig:
     gate_chi2: float = 16.0  # innovations beyond this Mahalanobis^2 are down-weighted; inf disables
     jump_frames: int = 2  # this many gated innovations in a row: the position jumped, re-anchor (0: never)
     max_idle_s: float = 5.0  # vehicles not updated for longer than this are forgotten
+    # A vehicle's direction of travel: the way its velocity has carried it, over its last `travel_memory_m`
+    # metres, once that is `travel_min_m` or more.  Standing, the direction of its (noise) velocity is none,
+    # but it still faces the way it came; a filter's brief overshoot after an abrupt stop (a crash) moves that
+    # sum by a few decimetres only.
+    travel_memory_m: float = 20.0
+    travel_min_m: float = 1.0
 
     def __post_init__(self) -> None:
         if self.model not in _MODELS:
@@ -180,6 +186,7 @@ class FrameMotion:
     n_steady: np.ndarray  # (K,) observations since the position last jumped (as in KinematicState)
     mean: np.ndarray  # (K, H, 2) predicted centres at the horizons asked for
     cov: np.ndarray  # (K, H, 2, 2) their covariances
+    travel: np.ndarray | None = None  # (K, 2) unit direction of travel when last moving (zero: never seen moving)
 
 
 @dataclass
@@ -519,6 +526,7 @@ class RoadKinematics:
         self._emp = np.zeros((cap, 2, 2))  # smooth model: empirical measurement covariance
         self._out = np.zeros(cap, dtype=np.int64)  # consecutive gated innovations (jump detection)
         self._n_at_jump = np.zeros(cap, dtype=np.int64)  # observation count when the position last jumped
+        self._travel = np.zeros((cap, 2))  # displacement by the velocity, m, at most travel_memory_m long
         self._imm = c.model == "imm"
         if self._imm:  # per-mode states (0: steady CV, 1: manoeuvre CA) and mode probabilities
             self._xm = np.zeros((cap, 2, 6))
@@ -618,6 +626,10 @@ class RoadKinematics:
             self._t[so] = t
             self._dt[so] = dt
             self._n[so] += 1
+            tr = self._travel[so] + self._x[so, 2:4] * dt[:, None]
+            length = np.hypot(tr[:, 0], tr[:, 1])
+            cap = self.config.travel_memory_m
+            self._travel[so] = tr * np.minimum(1.0, cap / np.maximum(length, 1e-12))[:, None]
         self._last_ids = ids_a
         return self._state(slots, ids_a)
 
@@ -667,7 +679,11 @@ class RoadKinematics:
         vel = x[:, 2:4].copy()
         acc = x[:, 4:6].copy() if self._S == 6 else np.zeros_like(vel)
         speed = np.hypot(vel[:, 0], vel[:, 1])
-        return FrameMotion(keep, vel, acc, speed, self._n[slots] - self._n_at_jump[slots], mean, cov)
+        n_steady = self._n[slots] - self._n_at_jump[slots]
+        tr = self._travel[slots]
+        length = np.hypot(tr[:, 0], tr[:, 1])
+        travel = np.where((length >= self.config.travel_min_m)[:, None], tr / np.maximum(length, 1e-12)[:, None], 0.0)
+        return FrameMotion(keep, vel, acc, speed, n_steady, mean, cov, travel)
 
     def _predict_slots(self, h: np.ndarray, slots: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
         """`predict` of checked horizons h (H,) for the vehicles in ``slots``."""
@@ -879,6 +895,7 @@ class RoadKinematics:
         self._emp = np.concatenate([self._emp, np.zeros((pad, 2, 2))])
         self._out = np.concatenate([self._out, np.zeros(pad, dtype=np.int64)])
         self._n_at_jump = np.concatenate([self._n_at_jump, np.zeros(pad, dtype=np.int64)])
+        self._travel = np.concatenate([self._travel, np.zeros((pad, 2))])
         if self._imm:
             self._xm = np.concatenate([self._xm, np.zeros((pad, 2, 6))])
             self._Pm = np.concatenate([self._Pm, np.zeros((pad, 2, 6, 6))])
@@ -926,6 +943,7 @@ class RoadKinematics:
         self._emp[slots] = R
         self._out[slots] = 0
         self._n_at_jump[slots] = 0
+        self._travel[slots] = 0.0
 
     def _jumps(self, slots: np.ndarray, d2: np.ndarray) -> np.ndarray:
         """Count gated innovations in a row; True where they reach ``jump_frames`` (a jump)."""

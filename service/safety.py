@@ -47,6 +47,9 @@ class VehicleBatch:
     pred_cov: np.ndarray  # (N, H, 2, 2) m²
     horizons: np.ndarray  # (H,) s
     n_obs: np.ndarray  # (N,) int
+    # (N, 2) unit direction of each vehicle's travel when it last moved (zero where never seen moving):
+    # a standing vehicle's heading (`headings`); None: unknown for all.
+    travel: np.ndarray | None = None
 
     def __post_init__(self) -> None:
         self.ids = np.asarray(self.ids, dtype=np.int64).reshape(-1)
@@ -73,6 +76,12 @@ class VehicleBatch:
             setattr(self, name, arr)
         if self.cls.shape != (n,):
             raise ValueError(f"VehicleBatch.cls: expected shape ({n},), got {self.cls.shape}")
+        travel = np.zeros((n, 2)) if self.travel is None else np.asarray(self.travel, dtype=np.float64)
+        if travel.size == 0 and n == 0:
+            travel = travel.reshape(0, 2)
+        if travel.shape != (n, 2) or not np.isfinite(travel).all():
+            raise ValueError(f"VehicleBatch.travel: expected finite directions of shape {(n, 2)}, got {travel.shape}")
+        self.travel = travel
         self._check_ids_unique()
         _check_batch_horizons(self.horizons)
         self._check_finite(("pos", "vel", "footprint"))
@@ -104,7 +113,19 @@ class VehicleBatch:
         """The batch of vehicles ``idx`` (indices or a boolean mask), in that order."""
         rows = {
             name: getattr(self, name)[idx]
-            for name in ("ids", "cls", "pos", "vel", "acc", "speed", "footprint", "pred_mean", "pred_cov", "n_obs")
+            for name in (
+                "ids",
+                "cls",
+                "pos",
+                "vel",
+                "acc",
+                "speed",
+                "footprint",
+                "pred_mean",
+                "pred_cov",
+                "n_obs",
+                "travel",
+            )
         }
         if isinstance(idx, np.ndarray) and idx.ndim == 1 and idx.dtype.kind in "biu" and len(self):
             # Rows of a checked batch keep their dtypes, shapes and finite values: only repeated
@@ -235,6 +256,7 @@ def batch_from_state(
         horizons=hz,
         # what the safety measures may trust: fixes since the track last jumped onto another blob
         n_obs=motion.n_steady,
+        travel=motion.travel if motion.travel is not None else np.zeros((len(ids_a), 2)),
     )
     # Every array has its dtype and shape by construction: what `__post_init__` would still find
     # wrong is a repeated id, bad horizons or non-finite values (a finite footprint, the centre
@@ -281,7 +303,13 @@ class PairMeasures:
 
 
 def headings(batch: VehicleBatch, min_speed_mps: float = 0.5) -> np.ndarray:
-    """Unit heading per vehicle: the velocity direction, or the footprint's long axis (towards +x) when slow."""
+    """Unit heading per vehicle: the velocity direction; when slow, the way it last travelled (`travel`), or
+    the footprint's long axis (towards +x) for a vehicle never seen moving.
+
+    A standing vehicle's velocity is noise.  Its footprint's axis has no front: towards +x, a car standing
+    in a lane of traffic coming towards -x faced the car that ran up behind it, and their conflict read as
+    head-on (and a passage over the cells it had left, as crossing) on cameras that see that lane coming.
+    """
     n = len(batch)
     if n == 0:
         return np.zeros((0, 2))
@@ -292,6 +320,9 @@ def headings(batch: VehicleBatch, min_speed_mps: float = 0.5) -> np.ndarray:
     e1, e2 = fp[:, 1] - fp[:, 0], fp[:, 2] - fp[:, 1]
     long_axis = np.where((np.sqrt(_sq2(e1)) >= np.sqrt(_sq2(e2)))[:, None], e1, e2)
     long_axis = np.where(long_axis[:, :1] < 0, -long_axis, long_axis)
+    travel = getattr(batch, "travel", None)
+    if travel is not None:
+        long_axis = np.where((_sq2(travel) > 0)[:, None], travel, long_axis)
     d = np.where((np.sqrt(_sq2(vel)) >= min_speed_mps)[:, None], vel, long_axis)
     norm = np.sqrt(_sq2(d))[:, None]
     return d / np.where(norm > 0, norm, 1.0)

@@ -610,7 +610,8 @@ def _raised(fn, *args, **kw) -> tuple[str, str] | None:
 
 
 def _batch(b) -> dict:
-    return {k: getattr(b, k) for k in VehicleBatch.__dataclass_fields__}
+    # (``travel`` came after the frozen implementation: the directions of standing vehicles, tested in test_safety_gaps)
+    return {k: getattr(b, k) for k in VehicleBatch.__dataclass_fields__ if k != "travel"}
 
 
 # ---------------------------------------------------------------------------- tracker scenes
