@@ -80,6 +80,12 @@ class DangerConfig(BaseModel):
         " to part of a vehicle (a body missing its lower half puts the box metres across the road), and a crash"
         " predicted from it is a phantom's",
     )
+    conflict_max_width_m: Pos = Field(
+        3.0,
+        description="conflicts only between vehicles whose footprints are at most this wide across their heading"
+        " (as for predict_max_width_m): far away, a box fitted to a merged blob or to part of a vehicle stands"
+        " across two lanes, and the TTC and DRAC of the cars passing it in the next lane are a phantom's",
+    )
     opposite_min_deg: Annotated[float, Field(gt=90, le=180)] = Field(
         150.0, description="vehicles heading apart by more than this pass in opposite lanes ..."
     )

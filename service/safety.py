@@ -302,13 +302,14 @@ class PairMeasures:
         return float(self.gap[i, j])
 
 
-def headings(batch: VehicleBatch, min_speed_mps: float = 0.5) -> np.ndarray:
-    """Unit heading per vehicle: the velocity direction; when slow, the way it last travelled (`travel`), or
-    the footprint's long axis (towards +x) for a vehicle never seen moving.
+def headings(batch: VehicleBatch, min_speed_mps: float = 0.5, travel_below_mps: float = 2.0) -> np.ndarray:
+    """Unit heading per vehicle: the velocity direction; below ``travel_below_mps`` the way it last travelled
+    (`travel`) where known; else below ``min_speed_mps`` the footprint's long axis (towards +x).
 
-    A standing vehicle's velocity is noise.  Its footprint's axis has no front: towards +x, a car standing
-    in a lane of traffic coming towards -x faced the car that ran up behind it, and their conflict read as
-    head-on (and a passage over the cells it had left, as crossing) on cameras that see that lane coming.
+    A standing or creeping vehicle's velocity is mostly noise (a bus at its stop, estimated at 3-5 km/h, read
+    as heading 60-70 degrees off the road).  Its footprint's axis has no front: towards +x, a car standing in a
+    lane of traffic coming towards -x faced the car that ran up behind it, and their conflict read as head-on
+    (and a passage over the cells it had left, as crossing) on cameras that see that lane coming.
     """
     n = len(batch)
     if n == 0:
@@ -320,10 +321,11 @@ def headings(batch: VehicleBatch, min_speed_mps: float = 0.5) -> np.ndarray:
     e1, e2 = fp[:, 1] - fp[:, 0], fp[:, 2] - fp[:, 1]
     long_axis = np.where((np.sqrt(_sq2(e1)) >= np.sqrt(_sq2(e2)))[:, None], e1, e2)
     long_axis = np.where(long_axis[:, :1] < 0, -long_axis, long_axis)
+    speed = np.sqrt(_sq2(vel))
+    d = np.where((speed >= min_speed_mps)[:, None], vel, long_axis)
     travel = getattr(batch, "travel", None)
     if travel is not None:
-        long_axis = np.where((_sq2(travel) > 0)[:, None], travel, long_axis)
-    d = np.where((np.sqrt(_sq2(vel)) >= min_speed_mps)[:, None], vel, long_axis)
+        d = np.where(((_sq2(travel) > 0) & (speed < travel_below_mps))[:, None], travel, d)
     norm = np.sqrt(_sq2(d))[:, None]
     return d / np.where(norm > 0, norm, 1.0)
 

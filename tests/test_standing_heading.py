@@ -77,3 +77,27 @@ def test_a_car_running_up_to_a_standing_one_in_a_coming_lane_raises_a_rear_end_c
         assert alerts, direction
         assert all(a.measures["angle_deg"] < 5.0 for a in alerts), direction
         assert conflict_type(alerts[0].measures["angle_deg"], cfg) == conflict_type(0.0, cfg)
+
+
+def test_a_creeping_vehicle_faces_the_way_it_came_not_its_velocitys_noise() -> None:
+    _, batches = _scene(-1.0)
+    b = batches[-1].take(np.arange(2))
+    b.vel[0] = [0.3, 1.0]  # 3.8 km/h, 73 degrees off its way: what a bus at its stop can read
+    b.speed[0] = float(np.hypot(*b.vel[0]))
+    np.testing.assert_allclose(headings(b)[0], [-1.0, 0.0], atol=1e-3)
+    b.vel[0], b.speed[0] = [-2.5, 0.0], 2.5  # moving: its velocity
+    np.testing.assert_allclose(headings(b)[0], [-1.0, 0.0], atol=1e-9)
+
+
+def test_no_conflict_with_a_footprint_wider_than_any_vehicle() -> None:
+    cfg = DangerConfig()
+    for widen, expect in ((0.0, True), (2.5, False)):
+        _, batches = _scene(1.0)
+        engine = EventEngine(cfg)
+        raised = False
+        for k, b in enumerate(batches):
+            if widen:  # the standing car's box stands across two lanes (a merged blob, far away)
+                b.footprint[0, :2, 1] += widen / 2
+                b.footprint[0, 2:, 1] -= widen / 2
+            raised |= any(a.type == "conflict" for a in engine.step(k, k / FPS, b))
+        assert raised == expect, widen
