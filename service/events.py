@@ -38,7 +38,7 @@ import numpy as np
 
 from service.danger import DangerAnalyzer, FrameMeasures
 from service.danger_config import DangerConfig
-from service.safety import CONFLICT_TYPES, KMH, VehicleBatch, conflict_type, upper_triangle
+from service.safety import CONFLICT_TYPES, KMH, PairMeasures, VehicleBatch, conflict_type, upper_triangle
 from service.schemas import Alert
 
 CLOSE_CALL_TYPES = ("close_following", "conflict", "crash_predicted", "crash_detected")
@@ -792,17 +792,17 @@ class EventEngine:
             self._emit(out, key, "crash_predicted", pr.pair, frame, t, pr.danger, pr.location, m)
 
     @staticmethod
-    def _across(pm, i: int) -> np.ndarray:
+    def _across(pm: PairMeasures, i: int) -> np.ndarray:
         """Unit vector (2,) across vehicle ``i``'s heading: the measures' (`headings`: a standing vehicle's is
         the way it came, not the direction of its velocity's noise)."""
         d = pm.heading[i]
         return np.array([-d[1], d[0]])
 
-    def _width(self, batch: VehicleBatch, pm, i: int) -> float:
+    def _width(self, batch: VehicleBatch, pm: PairMeasures, i: int) -> float:
         """Vehicle ``i``'s footprint extent across its heading, metres."""
         return float(np.ptp(batch.footprint[i] @ self._across(pm, i)))
 
-    def _too_wide(self, batch: VehicleBatch, pm, i: int, j: int, limit: float) -> bool:
+    def _too_wide(self, batch: VehicleBatch, pm: PairMeasures, i: int, j: int, limit: float) -> bool:
         """Whether either footprint of pair (i, j) is wider across its heading than ``limit`` m: no road vehicle's."""
         return max(self._width(batch, pm, i), self._width(batch, pm, j)) > limit
 

@@ -47,8 +47,8 @@ class VehicleBatch:
     pred_cov: np.ndarray  # (N, H, 2, 2) m²
     horizons: np.ndarray  # (H,) s
     n_obs: np.ndarray  # (N,) int
-    # (N, 2) unit direction of each vehicle's travel when it last moved (zero where never seen moving):
-    # a standing vehicle's heading (`headings`); None: unknown for all.
+    # (N, 2) unit direction each vehicle has travelled lately (`RoadKinematics`; zero where it has not moved a
+    # metre yet): a standing or creeping vehicle's heading (`headings`).  None: unknown for all (zeros).
     travel: np.ndarray | None = None
 
     def __post_init__(self) -> None:

@@ -76,7 +76,9 @@ SUITE: tuple[SuiteEntry, ...] = (
 # oblique 11 m mast) was used to choose the motion detector's `inset_px`; the second (seeds 201-212, on a
 # 12.5 m gantry at -20 degrees, an 8 m pole at 28 degrees with a 76 degree lens, a 10.5 m bridge looking
 # back and a 16.5 m mast at -38 degrees) showed faults that were mended and was used to bound the turned
-# 3D boxes' lateral speed.  Neither holds anything out any more; their seeds are retired.
+# 3D boxes' lateral speed.  Neither holds anything out any more; their seeds are retired.  This third one was
+# run on the code of record, and then looked at for the conflicts it showed against boxes wider than any
+# vehicle (README, Known limits): the next session that tunes should render a fourth.
 HOLDOUT_CAMERAS: dict[str, dict] = {
     "overpass_high": {"height_m": 14.0, "pitch_deg": 19.0, "yaw_deg": 8.0, "roll_deg": 0.5, "fov_deg": 52.0},
     "pole_low_right": {"height_m": 6.5, "pitch_deg": 7.5, "yaw_deg": -24.0, "roll_deg": 1.2, "fov_deg": 72.0},
