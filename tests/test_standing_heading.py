@@ -23,7 +23,7 @@ def _scene(direction: float) -> tuple[RoadKinematics, list[VehicleBatch]]:
     for k in range(int(-1.0 * FPS), int(4.0 * FPS)):
         t = k / FPS
         tau = max(2.0 - t, 0.0)  # time left to the stop
-        lead = 60.0 - (15.0 * tau - 3.0 * tau**2 if tau <= 2.5 else 18.75 + 15.0 * (tau - 2.5))
+        lead = 60.0 - (3.0 * tau**2 if tau <= 2.5 else 18.75 + 15.0 * (tau - 2.5))
         follow = 15.0 + 10.0 * t
         xs = np.array([lead, follow]) * direction
         kin.update(np.array([1, 2]), t, np.column_stack([xs, np.zeros(2)]))
