@@ -431,7 +431,7 @@ class EventEngine:
             for i, j in zip(*(k.tolist() for k in np.nonzero(hit)), strict=True):
                 if pm.angle[i, j] >= cfg.opposite_min_deg and not self._paths_meet(batch, i, j):
                     continue  # oncoming traffic passing in its own lane
-                if self._too_wide(batch, pm, i, j, cfg.conflict_max_width_m):
+                if self._too_wide(pm, i, j, cfg.conflict_max_width_m):
                     continue  # (a box no vehicle's: its measures are a phantom's)
                 key = ("conflict", *sorted((int(ids[i]), int(ids[j]))))
                 if self._timers.update(key, t) >= cfg.conflict_sustain_s:
@@ -457,7 +457,7 @@ class EventEngine:
                 continue
             if may_conflict is None or not may_conflict[i, j]:
                 continue  # (too young, too slow, touching or placed too loosely: as above)
-            if self._too_wide(batch, pm, i, j, cfg.conflict_max_width_m):
+            if self._too_wide(pm, i, j, cfg.conflict_max_width_m):
                 continue
             key = ("conflict", *sorted((ev.first, ev.second)))
             m = self._pair_dict(batch, pm, i, j)
@@ -778,7 +778,7 @@ class EventEngine:
                 continue
             if pr.contact_s is not None and pr.contact_s < cfg.predict_min_lead_s:
                 continue
-            if self._too_wide(batch, pm, i, j, cfg.predict_max_width_m):
+            if self._too_wide(pm, i, j, cfg.predict_max_width_m):
                 continue
             if pm.angle[i, j] >= cfg.opposite_min_deg and not self._paths_meet(batch, i, j):
                 continue
@@ -792,19 +792,9 @@ class EventEngine:
             self._emit(out, key, "crash_predicted", pr.pair, frame, t, pr.danger, pr.location, m)
 
     @staticmethod
-    def _across(pm: PairMeasures, i: int) -> np.ndarray:
-        """Unit vector (2,) across vehicle ``i``'s heading: the measures' (`headings`: a standing vehicle's is
-        the way it came, not the direction of its velocity's noise)."""
-        d = pm.heading[i]
-        return np.array([-d[1], d[0]])
-
-    def _width(self, batch: VehicleBatch, pm: PairMeasures, i: int) -> float:
-        """Vehicle ``i``'s footprint extent across its heading, metres."""
-        return float(np.ptp(batch.footprint[i] @ self._across(pm, i)))
-
-    def _too_wide(self, batch: VehicleBatch, pm: PairMeasures, i: int, j: int, limit: float) -> bool:
+    def _too_wide(pm: PairMeasures, i: int, j: int, limit: float) -> bool:
         """Whether either footprint of pair (i, j) is wider across its heading than ``limit`` m: no road vehicle's."""
-        return max(self._width(batch, pm, i), self._width(batch, pm, j)) > limit
+        return max(float(pm.width[i]), float(pm.width[j])) > limit
 
     def _paths_meet(self, batch: VehicleBatch, i: int, j: int) -> bool:
         """Whether two opposing vehicles' paths overlap laterally (else they pass in their lanes), across the

@@ -12,8 +12,9 @@ the (N, N) arrays, never zero; ``None`` when it leaves the process (JSON has no 
 
 from __future__ import annotations
 
+import functools
 from collections.abc import Sequence
-from dataclasses import dataclass
+from dataclasses import dataclass, fields
 from typing import TYPE_CHECKING
 
 import numpy as np
@@ -96,14 +97,14 @@ class VehicleBatch:
                 raise ValueError(f"VehicleBatch.{name}: values must be finite")
 
     @staticmethod
-    def _trusted(**fields: np.ndarray) -> VehicleBatch:
+    def _trusted(**arrays: np.ndarray) -> VehicleBatch:
         """A batch of arrays already of the right dtypes and shapes, built without `__post_init__`.
 
         For callers that made (or checked) them so, and checked the values that could be wrong:
         the checks cost more than the rest of building a frame's batch.
         """
         batch = object.__new__(VehicleBatch)
-        batch.__dict__.update(fields)
+        batch.__dict__.update(arrays)
         return batch
 
     def __len__(self) -> int:
@@ -111,22 +112,7 @@ class VehicleBatch:
 
     def take(self, idx: np.ndarray) -> VehicleBatch:
         """The batch of vehicles ``idx`` (indices or a boolean mask), in that order."""
-        rows = {
-            name: getattr(self, name)[idx]
-            for name in (
-                "ids",
-                "cls",
-                "pos",
-                "vel",
-                "acc",
-                "speed",
-                "footprint",
-                "pred_mean",
-                "pred_cov",
-                "n_obs",
-                "travel",
-            )
-        }
+        rows = {name: getattr(self, name)[idx] for name in _ROW_FIELDS}
         if isinstance(idx, np.ndarray) and idx.ndim == 1 and idx.dtype.kind in "biu" and len(self):
             # Rows of a checked batch keep their dtypes, shapes and finite values: only repeated
             # indices can make it invalid (numpy raises on a wrong mask or index itself).
@@ -186,6 +172,10 @@ class VehicleBatch:
             horizons=hz,
             n_obs=np.broadcast_to(np.asarray(n_obs), (n,)).copy(),
         )
+
+
+# The per-vehicle fields (all but ``horizons``), which `VehicleBatch.take` takes rows of.
+_ROW_FIELDS = tuple(f.name for f in fields(VehicleBatch) if f.name != "horizons")
 
 
 def _check_batch_horizons(h: np.ndarray) -> None:
@@ -294,6 +284,17 @@ class PairMeasures:
     gap_exact: np.ndarray | None = None  # (N, N) bool
     footprint: np.ndarray | None = None  # (N, 4, 2) m, for `exact_gap`
 
+    @functools.cached_property
+    def width(self) -> np.ndarray:
+        """(N,) m: each footprint's extent across its heading (``heading``: a standing vehicle's is the way it
+        came, not its velocity's noise).  A road vehicle is at most 2.6 m wide; a wider footprint is a blob of
+        several or a box fitted to part of one."""
+        if self.footprint is None:
+            raise ValueError("PairMeasures.width needs the footprints the measures were taken on")
+        across = np.stack([-self.heading[:, 1], self.heading[:, 0]], axis=1)
+        proj = np.einsum("nkd,nd->nk", self.footprint, across)
+        return proj.max(axis=1) - proj.min(axis=1)
+
     def exact_gap(self, i: int, j: int) -> float:
         """The exact footprint gap of pair (i, j), computed on demand where ``gap`` holds a bound."""
         if self.gap_exact is None or self.gap_exact[i, j] or self.footprint is None:
@@ -323,9 +324,8 @@ def headings(batch: VehicleBatch, min_speed_mps: float = 0.5, travel_below_mps: 
     long_axis = np.where(long_axis[:, :1] < 0, -long_axis, long_axis)
     speed = np.sqrt(_sq2(vel))
     d = np.where((speed >= min_speed_mps)[:, None], vel, long_axis)
-    travel = getattr(batch, "travel", None)
-    if travel is not None:
-        d = np.where(((_sq2(travel) > 0) & (speed < travel_below_mps))[:, None], travel, d)
+    travel = batch.travel
+    d = np.where(((_sq2(travel) > 0) & (speed < travel_below_mps))[:, None], travel, d)
     norm = np.sqrt(_sq2(d))[:, None]
     return d / np.where(norm > 0, norm, 1.0)
 
