@@ -3,6 +3,7 @@ danger -> events (DESIGN.md "Pipeline").  No I/O here: frames in, states and ale
 
 from __future__ import annotations
 
+import math
 import time
 from collections.abc import Collection, Sequence
 from dataclasses import dataclass, field
@@ -90,6 +91,17 @@ class PipelineConfig:
     # velocity, run on for a second), so the sigmas say nothing: a fix beyond `switch_min_jump_m` is then
     # another vehicle, whatever its Mahalanobis distance (the relink's test, `relink_gap_s`). 0 disables.
     switch_stale_s: float = 1.0
+    # A road vehicle does not turn round at speed.  A track whose fixes of the last `reverse_window_s` (at
+    # least `reverse_min_fixes`) run along the road against its course, both faster than
+    # `reverse_min_speed_mps` and the fixes' steps `reverse_sigmas` of their own noise from standing, has
+    # taken over a vehicle going the other way (one entering the picture where another left it), with a
+    # jump too small for the switch test, or its course was never the vehicle's (a young track's first
+    # velocity, run on because every fix since was gated).  It gets a new id, its course starting from the
+    # fixes since it turned, as after a switch.  reverse_window_s 0 disables.
+    reverse_window_s: float = 0.4
+    reverse_min_fixes: int = 5
+    reverse_min_speed_mps: float = 5.0
+    reverse_sigmas: float = 4.0
     # A track starting where a lost vehicle was due (the tracker lost it: its image box drifted while
     # it was missed for a few frames, or hidden in another's blob) is that vehicle: its first fix
     # within `relink_chi2` (squared Mahalanobis, 2 dof: 99 %) of the lost vehicle's predicted
@@ -106,6 +118,18 @@ class PipelineConfig:
     # None: always reported.
     coast_box_margin: float | None = 1.0
 
+    def __post_init__(self) -> None:
+        w = self.reverse_window_s
+        if not (isinstance(w, int | float) and math.isfinite(w) and w >= 0):
+            raise ValueError(f"PipelineConfig.reverse_window_s must be a number of seconds >= 0, got {w!r}")
+        n = self.reverse_min_fixes
+        if not isinstance(n, int) or isinstance(n, bool) or n < 3:
+            raise ValueError(f"PipelineConfig.reverse_min_fixes must be an integer >= 3 (two steps), got {n!r}")
+        for name in ("reverse_min_speed_mps", "reverse_sigmas"):
+            v = getattr(self, name)
+            if not (isinstance(v, int | float) and math.isfinite(v) and v > 0):
+                raise ValueError(f"PipelineConfig.{name} must be a number > 0, got {v!r}")
+
 
 def _matched(tracks: list[Track], parts: Collection[int]) -> list[Track]:
     """The tracks matched this frame to a detection that is not a merged blob's part (indices ``parts``)."""
@@ -121,6 +145,20 @@ def _retag(tracks: list[Track], old: int, new: int) -> None:
     for tr in tracks:
         if tr.id == old:
             tr.id = new
+
+
+def _row_medians(a: np.ndarray, n: np.ndarray) -> np.ndarray:
+    """Median of each row of ``a`` (R,K) over its ``n`` (R,) finite values, the others NaN (np.nanmedian's
+    numbers, without its per-row cost)."""
+    srt = np.sort(a, axis=1)  # NaN last
+    lo = np.take_along_axis(srt, ((n - 1) // 2)[:, None], axis=1)[:, 0]
+    hi = np.take_along_axis(srt, (n // 2)[:, None], axis=1)[:, 0]
+    return (lo + hi) / 2
+
+
+def _along_std(noise: np.ndarray) -> float:
+    """The along-road std of a fix's noise, given as per-axis stds (2,) or a full covariance (2,2)."""
+    return float(noise[0]) if noise.shape == (2,) else float(np.sqrt(noise[0, 0]))
 
 
 def _noise_cov(noise: list[np.ndarray]) -> np.ndarray:
@@ -143,6 +181,8 @@ class VehicleRecord:
     # Fixes in a row far beyond the kinematic prediction (`switch_*`), held back from the kinematics
     # until they make a new vehicle or turn out to be outliers: (t, centre, noise).
     far_fixes: list[tuple[float, np.ndarray, np.ndarray]] = field(default_factory=list)
+    # The fixes handed to the kinematics in the last `reverse_window_s`: (t, centre, noise, along-road std).
+    recent: list[tuple[float, np.ndarray, np.ndarray, float]] = field(default_factory=list)
 
 
 @dataclass
@@ -449,7 +489,9 @@ class CameraPipeline:
             self.kinematics.forget(gone)
             for i in gone:
                 del self.records[i]
-        for old, held in self._switched(measured, t).items():
+        switched = self._switched(measured, t)
+        switched.update(self._reversed(measured, t))
+        for old, held in switched.items():
             new = self.tracker.split(old)
             measured[new] = measured.pop(old)
             rec = self.records[new] = self.records.pop(old)
@@ -457,12 +499,19 @@ class CameraPipeline:
             self.kinematics.forget([old])
             for t_h, xy_h, noise_h in held:  # the new vehicle's course starts with its held fixes
                 self._update_kinematics(np.array([new]), t_h, xy_h[None], [noise_h])
+            rec.recent = [(*f, _along_std(f[2])) for f in held]
             _retag(tracks, old, new)
         self._relink(tracks, measured, t)
         if measured:
             ids = np.fromiter(measured, dtype=np.int64, count=len(measured))
             xy = np.stack([measured[i][0] for i in ids.tolist()])
             self._update_kinematics(ids, t, xy, [measured[i][1] for i in ids.tolist()])
+            if self.config.reverse_window_s > 0:
+                since = t - self.config.reverse_window_s
+                for i, (c, noise) in measured.items():
+                    rec = self.records[i]
+                    rec.recent = [f for f in rec.recent if f[0] >= since]
+                    rec.recent.append((t, c, noise, _along_std(noise)))
         elif self._clock_behind(t):
             # No fix this frame: the vehicles that coast are still reported where they are now, not
             # where the last fix of any vehicle left the clock.
@@ -596,6 +645,62 @@ class CameraPipeline:
             self.kinematics.update(ids, t, xy, meas_std=np.stack(noise))
         else:
             self.kinematics.update(ids, t, xy, meas_cov=_noise_cov(noise))
+
+    def _reversed(
+        self, measured: dict[int, tuple[np.ndarray, np.ndarray]], t: float
+    ) -> dict[int, list[tuple[float, np.ndarray, np.ndarray]]]:
+        """Tracks whose fixes of the last `reverse_window_s`, with this frame's, run against their course
+        along the road (`reverse_*`) -> their fixes since they turned, which start the new vehicle's course."""
+        cfg = self.config
+        if cfg.reverse_window_s <= 0 or not self._clock_behind(t):
+            return {}
+        since = t - cfg.reverse_window_s
+        windows = {
+            i: w
+            for i in measured
+            if i in self.kinematics
+            and len(w := [f for f in self.records[i].recent if f[0] >= since]) + 1 >= cfg.reverse_min_fixes
+        }
+        if not windows:
+            return {}
+        ids = list(windows)
+        course = self.kinematics.state(np.asarray(ids, dtype=np.int64)).vel[:, 0]
+        # (A turned track's last step runs against its course too: only those are looked at further.)
+        last = np.array([(windows[i][-1][0], windows[i][-1][1][0], measured[i][0][0]) for i in ids])
+        last_step = (last[:, 2] - last[:, 1]) / (t - last[:, 0]) * np.sign(course)
+        moving = (np.abs(course) >= cfg.reverse_min_speed_mps) & (last_step <= -cfg.reverse_min_speed_mps)
+        if not moving.any():
+            return {}
+        ids = [i for i, m in zip(ids, moving.tolist(), strict=True) if m]
+        course = course[moving]
+        # (time, along-road position, its std) of each window's fixes and this frame's, NaN-padded in front
+        k = max(len(windows[i]) for i in ids) + 1
+        ts, xs, sd = (np.full((len(ids), k), np.nan) for _ in range(3))
+        start = [k - 1 - len(windows[i]) for i in ids]
+        for r, i in enumerate(ids):
+            c, noise = measured[i]
+            fixes = [*windows[i], (t, c, noise, _along_std(noise))]
+            ts[r, start[r] :] = [f[0] for f in fixes]
+            xs[r, start[r] :] = [f[1][0] for f in fixes]
+            sd[r, start[r] :] = [f[3] for f in fixes]
+        dt = np.diff(ts, axis=1)
+        # Step by step, so that one jump in the window (a track handed to the vehicle behind) is one step of
+        # many, not the slope; > 0: with the course.
+        step = np.diff(xs, axis=1) / dt * np.sign(course)[:, None]
+        noise = np.hypot(sd[:, 1:], sd[:, :-1]) / dt
+        n_steps = np.sum(np.isfinite(step), axis=1)
+        with np.errstate(invalid="ignore"):
+            against = -_row_medians(step, n_steps)
+            rev = (against >= cfg.reverse_min_speed_mps) & (
+                against * np.sqrt(n_steps) >= cfg.reverse_sigmas * _row_medians(noise, n_steps)
+            )
+        out: dict[int, list[tuple[float, np.ndarray, np.ndarray]]] = {}
+        for r in np.flatnonzero(rev).tolist():
+            # The vehicle's own fixes: those after the last step with the course (step j joins fixes j, j + 1).
+            with_course = np.flatnonzero(step[r, start[r] :] >= 0)
+            first = with_course[-1] + 2 if with_course.size else 0
+            out[ids[r]] = [f[:3] for f in windows[ids[r]][first:]]
+        return out
 
     def _switched(
         self, measured: dict[int, tuple[np.ndarray, np.ndarray]], t: float

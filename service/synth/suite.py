@@ -71,37 +71,40 @@ SUITE: tuple[SuiteEntry, ...] = (
 # The held-out suite: the same six scene types on cameras and seeds that no development decision has
 # seen (crashcast's defaults were chosen on SUITE).  Its figures say how the method carries over to
 # cameras it was not tuned on; run it rarely and never tune against it, or it stops saying that.
-# This is the third one (2026-12-17, second session of the day).  The first (seeds 101-112, on an
-# overpass 6 degrees off the road's axis, a 5.5 m pole, an 18 m tower with a 38 degree lens and an
-# oblique 11 m mast) was used to choose the motion detector's `inset_px`; the second (seeds 201-212, on a
-# 12.5 m gantry at -20 degrees, an 8 m pole at 28 degrees with a 76 degree lens, a 10.5 m bridge looking
-# back and a 16.5 m mast at -38 degrees) showed faults that were mended and was used to bound the turned
-# 3D boxes' lateral speed.  Neither holds anything out any more; their seeds are retired.  This third one was
-# run on the code of record, and then looked at for the conflicts it showed against boxes wider than any
-# vehicle (README, Known limits): the next session that tunes should render a fourth.
+# This is the fourth one (2026-12-18).  The first (seeds 101-112, on an overpass 6 degrees off the road's
+# axis, a 5.5 m pole, an 18 m tower with a 38 degree lens and an oblique 11 m mast) was used to choose the
+# motion detector's `inset_px`; the second (seeds 201-212, on a 12.5 m gantry at -20 degrees, an 8 m pole at
+# 28 degrees with a 76 degree lens, a 10.5 m bridge looking back and a 16.5 m mast at -38 degrees) showed
+# faults that were mended and was used to bound the turned 3D boxes' lateral speed; the third (seeds
+# 301-312, on a 14 m overpass 8 degrees off the road, a 6.5 m pole at -24 degrees with a 72 degree lens, a
+# 9 m bridge looking back with a 64 degree lens and a 13.5 m mast at 33 degrees) was looked at for the
+# conflicts against boxes wider than any vehicle and for the tracks that turned round (README).  None of
+# them holds anything out any more; their seeds are retired.
 HOLDOUT_CAMERAS: dict[str, dict] = {
-    "overpass_high": {"height_m": 14.0, "pitch_deg": 19.0, "yaw_deg": 8.0, "roll_deg": 0.5, "fov_deg": 52.0},
-    "pole_low_right": {"height_m": 6.5, "pitch_deg": 7.5, "yaw_deg": -24.0, "roll_deg": 1.2, "fov_deg": 72.0},
-    "bridge_back_wide": {"height_m": 9.0, "pitch_deg": 15.0, "yaw_deg": -168.0, "roll_deg": -0.8, "fov_deg": 64.0},
-    "mast_oblique": {"height_m": 13.5, "pitch_deg": 20.0, "yaw_deg": 33.0, "roll_deg": -1.2, "fov_deg": 50.0},
+    "gantry_high_left": {"height_m": 11.5, "pitch_deg": 16.0, "yaw_deg": 27.0, "roll_deg": 0.8, "fov_deg": 58.0},
+    "pole_mid_right": {"height_m": 8.5, "pitch_deg": 11.0, "yaw_deg": -19.0, "roll_deg": -1.5, "fov_deg": 66.0},
+    "bridge_back_tele": {"height_m": 10.5, "pitch_deg": 17.0, "yaw_deg": 172.0, "roll_deg": 1.4, "fov_deg": 48.0},
+    "mast_low_oblique": {"height_m": 7.5, "pitch_deg": 9.5, "yaw_deg": -36.0, "roll_deg": 0.6, "fov_deg": 74.0},
 }
-RETIRED_HOLDOUT_SEEDS: tuple[int, ...] = (*range(101, 113), *range(201, 213))
+RETIRED_HOLDOUT_SEEDS: tuple[int, ...] = (*range(101, 113), *range(201, 213), *range(301, 313))
 
 _ALL_CAMERAS = {**CAMERAS, **HOLDOUT_CAMERAS}
 
 HOLDOUT: tuple[SuiteEntry, ...] = (
-    SuiteEntry("steady_overpass", "steady", "overpass_high", 301, 20.0),
-    SuiteEntry("steady_polelow", "steady", "pole_low_right", 302, 20.0),
-    SuiteEntry("following_mastoblique", "following", "mast_oblique", 303, 20.0),
-    SuiteEntry("rear_end_overpass_going", "rear_end", "overpass_high", 304, 20.0),
-    SuiteEntry("rear_end_polelow_coming", "rear_end", "pole_low_right", 305, 20.0, (("event_heading", "coming"),)),
-    SuiteEntry("rear_end_bridgewide_going", "rear_end", "bridge_back_wide", 306, 20.0),
-    SuiteEntry("sideswipe_mastoblique_coming", "sideswipe", "mast_oblique", 307, 20.0, (("event_heading", "coming"),)),
-    SuiteEntry("sideswipe_polelow_going", "sideswipe", "pole_low_right", 308, 20.0, (("event_heading", "going"),)),
-    SuiteEntry("stopped_bridgewide_coming", "stopped", "bridge_back_wide", 309, 25.0, (("event_heading", "coming"),)),
-    SuiteEntry("stopped_overpass_going", "stopped", "overpass_high", 310, 25.0),
-    SuiteEntry("lowlight_polelow", "lowlight", "pole_low_right", 311, 20.0),
-    SuiteEntry("lowlight_bridgewide", "lowlight", "bridge_back_wide", 312, 15.0),
+    SuiteEntry("steady_gantryhigh", "steady", "gantry_high_left", 401, 20.0),
+    SuiteEntry("steady_polemid", "steady", "pole_mid_right", 402, 20.0),
+    SuiteEntry("following_mastlow", "following", "mast_low_oblique", 403, 20.0),
+    SuiteEntry("rear_end_gantryhigh_coming", "rear_end", "gantry_high_left", 404, 20.0, (("event_heading", "coming"),)),
+    SuiteEntry("rear_end_polemid_going", "rear_end", "pole_mid_right", 405, 20.0),
+    SuiteEntry("rear_end_bridgetele_going", "rear_end", "bridge_back_tele", 406, 20.0),
+    SuiteEntry("sideswipe_mastlow_going", "sideswipe", "mast_low_oblique", 407, 20.0, (("event_heading", "going"),)),
+    SuiteEntry(
+        "sideswipe_gantryhigh_coming", "sideswipe", "gantry_high_left", 408, 20.0, (("event_heading", "coming"),)
+    ),
+    SuiteEntry("stopped_bridgetele_coming", "stopped", "bridge_back_tele", 409, 25.0, (("event_heading", "coming"),)),
+    SuiteEntry("stopped_polemid_going", "stopped", "pole_mid_right", 410, 25.0),
+    SuiteEntry("lowlight_mastlow", "lowlight", "mast_low_oblique", 411, 20.0),
+    SuiteEntry("lowlight_bridgetele", "lowlight", "bridge_back_tele", 412, 15.0),
 )
 
 
