@@ -1,9 +1,9 @@
 """`crashcast analyze`: run the pipeline over one video file and write its results.
 
 Outputs in the chosen folder: ``system.json`` (BrnoCompSpeed system-result format plus
-``speed_kmh`` per car: the median of its measured frames' speeds), ``states.jsonl`` (one line a
-frame), ``alerts.jsonl`` (one line an alert or incident update) and ``timing.json`` (frames, wall
-seconds, ms per stage, the video).
+``speed_kmh`` per car: the median of its measured frames' speeds, null for a track that never had six
+fixes), ``states.jsonl`` (one line a frame), ``alerts.jsonl`` (one line an alert or incident update)
+and ``timing.json`` (frames, wall seconds, ms per stage, the video).
 """
 
 from __future__ import annotations
@@ -26,6 +26,11 @@ from service.output_folder import OutputPathError, output_folder
 from service.pipeline import STAGES, CameraPipeline, PipelineConfig
 from service.types import Detection
 from service.video import frames, in_thread
+
+# A car in system.json has a speed once its track has had six fixes: a younger track's velocity is mostly
+# the filter's first guesses (a far track's first fixes, metres apart, read 100-400 km/h), and the paper
+# leaves a track's first five out too.
+SETTLED_FIXES = 6
 
 ProgressFn = Callable[[int, int], None]
 
@@ -52,10 +57,12 @@ class CarTrack:
     pos_x: list[float] = field(default_factory=list)
     pos_y: list[float] = field(default_factory=list)
     speeds_kmh: list[float] = field(default_factory=list)  # the smoothed speed at each of ``frames``
+    settled: bool = False  # the track reached `SETTLED_FIXES` fixes
 
     @property
-    def speed_kmh(self) -> float:
-        """The car's speed: the median of its measured frames' speeds.
+    def speed_kmh(self) -> float | None:
+        """The car's speed: the median of its measured frames' speeds; None for a track that never had
+        `SETTLED_FIXES` fixes (its speeds are guesses).
 
         Not the speed at its last appearance (the paper's): a car leaves the view far away or cut by
         the frame's edge, where the fixes are worst; the median is robust to those and to a young
@@ -63,7 +70,7 @@ class CarTrack:
         mean speed against 4.8 / 2.1 km/h at the last appearance (2.4 / 0.8 against 3.2 / 1.3 for cars at a
         steady speed, whose mean is a few far tracks at night).
         """
-        return float(np.median(self.speeds_kmh)) if self.speeds_kmh else 0.0
+        return float(np.median(self.speeds_kmh)) if self.settled and self.speeds_kmh else None
 
 
 @dataclass
@@ -134,6 +141,7 @@ def analyze_video(
             for a in res.alerts:
                 alerts_f.write(a.model_dump_json(exclude_none=True) + "\n")
             n_alerts += len(res.alerts)
+            fixes = dict(zip(res.batch.ids.tolist(), res.batch.n_obs.tolist(), strict=True))
             for v in res.state.vehicles:
                 rec = res.records.get(v.id)
                 if rec is None or rec.contact_px is None or not rec.measured or rec.cut:
@@ -143,6 +151,7 @@ def analyze_video(
                 car.pos_x.append(float(rec.contact_px[0]))
                 car.pos_y.append(float(rec.contact_px[1]))
                 car.speeds_kmh.append(v.speed_kmh)
+                car.settled = car.settled or fixes.get(v.id, 0) >= SETTLED_FIXES
             if annotated is not None:
                 if writer is None:  # (a container that did not give the frame size)
                     writer = _annotated_writer(annotated, info.fps, (frame.shape[1], frame.shape[0]))

@@ -11,6 +11,7 @@ import cv2
 import numpy as np
 import pytest
 
+from service.analyze import SETTLED_FIXES, CarTrack
 from service.schemas import Alert, FrameState
 from service.synth.render import render_scene
 from service.synth.scenes import make_scene
@@ -42,7 +43,8 @@ def test_outputs_follow_the_formats(rear_end: tuple[Path, Path]) -> None:
         assert len(car["frames"]) == len(car["posX"]) == len(car["posY"]) >= 2
         assert car["frames"] == sorted(car["frames"])
         assert min(car["posX"]) >= 0 and max(car["posX"]) < 960 and min(car["posY"]) >= 0 and max(car["posY"]) < 540
-        assert isinstance(car["speed_kmh"], float)
+        # (A track with fewer fixes than SETTLED_FIXES has no speed: its velocity is the filter's first guesses.)
+        assert isinstance(car["speed_kmh"], float) or (car["speed_kmh"] is None and len(car["frames"]) < SETTLED_FIXES)
     states = [FrameState.model_validate_json(line) for line in (out / "states.jsonl").read_text().splitlines()]
     assert [s.frame for s in states] == list(range(len(states))) and len(states) == 16 * 25
     moving = [v for s in states for v in s.vehicles]
@@ -65,7 +67,15 @@ def test_a_cars_speed_is_the_median_of_its_measured_frames(rear_end: tuple[Path,
     assert cars
     for car in cars:
         speeds = [speed_at[(car["id"], f)] for f in car["frames"]]
-        assert car["speed_kmh"] == pytest.approx(float(np.median(speeds)), abs=1e-9)
+        if car["speed_kmh"] is not None:
+            assert car["speed_kmh"] == pytest.approx(float(np.median(speeds)), abs=1e-9)
+
+
+def test_a_track_that_never_settled_has_no_speed() -> None:
+    young = CarTrack(cls="car", frames=[1, 2, 3], pos_x=[0.0] * 3, pos_y=[0.0] * 3, speeds_kmh=[113.0, 365.0, 425.0])
+    assert young.speed_kmh is None
+    young.settled = True
+    assert young.speed_kmh == 365.0
 
 
 def test_eval_scores_the_scene_against_truth(rear_end: tuple[Path, Path]) -> None:
