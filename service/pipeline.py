@@ -490,7 +490,8 @@ class CameraPipeline:
             for i in gone:
                 del self.records[i]
         switched = self._switched(measured, t)
-        switched.update(self._reversed(measured, t))
+        for i, held in self._reversed(measured, t).items():
+            switched.setdefault(i, held)  # (a switch's held fixes are the new vehicle's already)
         for old, held in switched.items():
             new = self.tracker.split(old)
             measured[new] = measured.pop(old)
