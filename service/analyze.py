@@ -27,9 +27,9 @@ from service.pipeline import STAGES, CameraPipeline, PipelineConfig
 from service.types import Detection
 from service.video import frames, in_thread
 
-# A car in system.json has a speed once its track has had six fixes: a younger track's velocity is mostly
-# the filter's first guesses (a far track's first fixes, metres apart, read 100-400 km/h), and the paper
-# leaves a track's first five out too.
+# A car in system.json has a speed once its track has had six fixes on one course (since its position last
+# jumped: the batch's ``n_obs``): a younger course's velocity is mostly the filter's first guesses (a far
+# track's first fixes, metres apart, read 100-400 km/h), and the paper leaves a track's first five out too.
 SETTLED_FIXES = 6
 
 ProgressFn = Callable[[int, int], None]
@@ -57,7 +57,7 @@ class CarTrack:
     pos_x: list[float] = field(default_factory=list)
     pos_y: list[float] = field(default_factory=list)
     speeds_kmh: list[float] = field(default_factory=list)  # the smoothed speed at each of ``frames``
-    settled: bool = False  # the track reached `SETTLED_FIXES` fixes
+    settled: bool = False  # the track reached `SETTLED_FIXES` fixes on one course
 
     @property
     def speed_kmh(self) -> float | None:

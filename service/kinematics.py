@@ -186,7 +186,7 @@ class FrameMotion:
     n_steady: np.ndarray  # (K,) observations since the position last jumped (as in KinematicState)
     mean: np.ndarray  # (K, H, 2) predicted centres at the horizons asked for
     cov: np.ndarray  # (K, H, 2, 2) their covariances
-    travel: np.ndarray | None = None  # (K, 2) unit direction of its last travel_memory_m (zero: under travel_min_m)
+    travel: np.ndarray  # (K, 2) unit direction of its last travel_memory_m (zero: under travel_min_m)
 
 
 @dataclass

@@ -510,9 +510,10 @@ class CameraPipeline:
             if self.config.reverse_window_s > 0:
                 since = t - self.config.reverse_window_s
                 for i, (c, noise) in measured.items():
-                    rec = self.records[i]
-                    rec.recent = [f for f in rec.recent if f[0] >= since]
-                    rec.recent.append((t, c, noise, _along_std(noise)))
+                    recent = self.records[i].recent
+                    while recent and recent[0][0] < since:
+                        del recent[0]
+                    recent.append((t, c, noise, _along_std(noise)))
         elif self._clock_behind(t):
             # No fix this frame: the vehicles that coast are still reported where they are now, not
             # where the last fix of any vehicle left the clock.
@@ -656,24 +657,25 @@ class CameraPipeline:
         if cfg.reverse_window_s <= 0 or not self._clock_behind(t):
             return {}
         since = t - cfg.reverse_window_s
+        ids = [i for i in measured if i in self.kinematics and self.records[i].recent]
+        if not ids:
+            return {}
+        course = self.kinematics.state(np.asarray(ids, dtype=np.int64)).vel[:, 0]
+        # A turned track's last step runs against its course too: only those are looked at further.
+        last = np.array(
+            [(self.records[i].recent[-1][0], self.records[i].recent[-1][1][0], measured[i][0][0]) for i in ids]
+        )
+        last_step = (last[:, 2] - last[:, 1]) / (t - last[:, 0]) * np.sign(course)
+        moving = (np.abs(course) >= cfg.reverse_min_speed_mps) & (last_step <= -cfg.reverse_min_speed_mps)
         windows = {
             i: w
-            for i in measured
-            if i in self.kinematics
-            and len(w := [f for f in self.records[i].recent if f[0] >= since]) + 1 >= cfg.reverse_min_fixes
+            for i, m in zip(ids, moving.tolist(), strict=True)
+            if m and len(w := [f for f in self.records[i].recent if f[0] >= since]) + 1 >= cfg.reverse_min_fixes
         }
         if not windows:
             return {}
+        course = course[[k for k, i in enumerate(ids) if i in windows]]
         ids = list(windows)
-        course = self.kinematics.state(np.asarray(ids, dtype=np.int64)).vel[:, 0]
-        # (A turned track's last step runs against its course too: only those are looked at further.)
-        last = np.array([(windows[i][-1][0], windows[i][-1][1][0], measured[i][0][0]) for i in ids])
-        last_step = (last[:, 2] - last[:, 1]) / (t - last[:, 0]) * np.sign(course)
-        moving = (np.abs(course) >= cfg.reverse_min_speed_mps) & (last_step <= -cfg.reverse_min_speed_mps)
-        if not moving.any():
-            return {}
-        ids = [i for i, m in zip(ids, moving.tolist(), strict=True) if m]
-        course = course[moving]
         # (time, along-road position, its std) of each window's fixes and this frame's, NaN-padded in front
         k = max(len(windows[i]) for i in ids) + 1
         ts, xs, sd = (np.full((len(ids), k), np.nan) for _ in range(3))

@@ -246,7 +246,7 @@ def batch_from_state(
         horizons=hz,
         # what the safety measures may trust: fixes since the track last jumped onto another blob
         n_obs=motion.n_steady,
-        travel=motion.travel if motion.travel is not None else np.zeros((len(ids_a), 2)),
+        travel=motion.travel,
     )
     # Every array has its dtype and shape by construction: what `__post_init__` would still find
     # wrong is a repeated id, bad horizons or non-finite values (a finite footprint, the centre

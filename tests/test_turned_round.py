@@ -13,7 +13,7 @@ from service.types import Detection
 
 T_SWITCH = 3.0
 V = 10.0  # m/s, both cars
-Path = Callable[[float], np.ndarray | None]
+Route = Callable[[float], np.ndarray | None]  # time -> road position of the one blob (None: none)
 
 
 def coming_then_going(t: float) -> np.ndarray:
@@ -25,7 +25,7 @@ def coming_then_going(t: float) -> np.ndarray:
 
 
 class _OneBlob:
-    def __init__(self, cal, path: Path) -> None:
+    def __init__(self, cal, path: Route) -> None:
         self.cal, self.path = cal, path
 
     def detect(self, frame: np.ndarray, t: float) -> list[Detection]:
@@ -33,7 +33,7 @@ class _OneBlob:
         return [] if c is None else [outline_detection(box_corners(self.cal, float(c[0]), float(c[1])))]
 
 
-def _run(config: PipelineConfig, path: Path, seconds: float = 5.0) -> list[dict[int, tuple[float, float]]]:
+def _run(config: PipelineConfig, path: Route, seconds: float = 5.0) -> list[dict[int, tuple[float, float]]]:
     """Per frame: reported vehicle id -> (speed km/h, x m)."""
     cal = edge_calibration()
     return [
