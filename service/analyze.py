@@ -2,8 +2,8 @@
 
 Outputs in the chosen folder: ``system.json`` (BrnoCompSpeed system-result format plus
 ``speed_kmh`` per car: the median of its measured frames' speeds, null for a track that never had six
-fixes), ``states.jsonl`` (one line a frame), ``alerts.jsonl`` (one line an alert or incident update)
-and ``timing.json`` (frames, wall seconds, ms per stage, the video).
+fixes on one course), ``states.jsonl`` (one line a frame), ``alerts.jsonl`` (one line an alert or
+incident update) and ``timing.json`` (frames, wall seconds, ms per stage, the video).
 """
 
 from __future__ import annotations
