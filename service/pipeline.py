@@ -181,8 +181,8 @@ class VehicleRecord:
     # Fixes in a row far beyond the kinematic prediction (`switch_*`), held back from the kinematics
     # until they make a new vehicle or turn out to be outliers: (t, centre, noise).
     far_fixes: list[tuple[float, np.ndarray, np.ndarray]] = field(default_factory=list)
-    # The fixes handed to the kinematics in the last `reverse_window_s`: (t, centre, noise, along-road std).
-    recent: list[tuple[float, np.ndarray, np.ndarray, float]] = field(default_factory=list)
+    # The fixes handed to the kinematics in the last `reverse_window_s`: (t, centre, noise).
+    recent: list[tuple[float, np.ndarray, np.ndarray]] = field(default_factory=list)
 
 
 @dataclass
@@ -500,7 +500,7 @@ class CameraPipeline:
             self.kinematics.forget([old])
             for t_h, xy_h, noise_h in held:  # the new vehicle's course starts with its held fixes
                 self._update_kinematics(np.array([new]), t_h, xy_h[None], [noise_h])
-            rec.recent = [(*f, _along_std(f[2])) for f in held]
+            rec.recent = list(held)
             _retag(tracks, old, new)
         self._relink(tracks, measured, t)
         if measured:
@@ -513,7 +513,7 @@ class CameraPipeline:
                     recent = self.records[i].recent
                     while recent and recent[0][0] < since:
                         del recent[0]
-                    recent.append((t, c, noise, _along_std(noise)))
+                    recent.append((t, c, noise))
         elif self._clock_behind(t):
             # No fix this frame: the vehicles that coast are still reported where they are now, not
             # where the last fix of any vehicle left the clock.
@@ -682,10 +682,11 @@ class CameraPipeline:
         start = [k - 1 - len(windows[i]) for i in ids]
         for r, i in enumerate(ids):
             c, noise = measured[i]
-            fixes = [*windows[i], (t, c, noise, _along_std(noise))]
+            fixes = [*windows[i], (t, c, noise)]
             ts[r, start[r] :] = [f[0] for f in fixes]
             xs[r, start[r] :] = [f[1][0] for f in fixes]
-            sd[r, start[r] :] = [f[3] for f in fixes]
+            # (the along-road std only here: the few tracks that ran against their course last step)
+            sd[r, start[r] :] = [_along_std(f[2]) for f in fixes]
         dt = np.diff(ts, axis=1)
         # Step by step, so that one jump in the window (a track handed to the vehicle behind) is one step of
         # many, not the slope; > 0: with the course.
@@ -702,7 +703,7 @@ class CameraPipeline:
             # The vehicle's own fixes: those after the last step with the course (step j joins fixes j, j + 1).
             with_course = np.flatnonzero(step[r, start[r] :] >= 0)
             first = with_course[-1] + 2 if with_course.size else 0
-            out[ids[r]] = [f[:3] for f in windows[ids[r]][first:]]
+            out[ids[r]] = windows[ids[r]][first:]
         return out
 
     def _switched(
