@@ -15,6 +15,7 @@ from __future__ import annotations
 
 import json
 from collections import defaultdict
+from collections.abc import Sequence
 from dataclasses import dataclass, field
 from pathlib import Path
 
@@ -72,6 +73,9 @@ class SceneScore:
     speed_err: list[float] = field(default_factory=list)  # km/h per matched frame
     speed_err_last: list[float] = field(default_factory=list)  # paper: last smoothed speed vs mean truth speed
     speed_err_car: list[float] = field(default_factory=list)  # system.json's speed_kmh per car vs mean truth speed
+    # ... vs the median true speed over the car's own frames in system.json (the same stretch of road: the
+    # vehicle's mean speed includes what it did before and after the camera measured it)
+    speed_err_car_own: list[float] = field(default_factory=list)
     # the same two, only for vehicles whose true speed hardly changes (the paper's highway setting)
     speed_err_last_steady: list[float] = field(default_factory=list)
     speed_err_car_steady: list[float] = field(default_factory=list)
@@ -315,13 +319,18 @@ def score_scene(truth_dir: str | Path, analyze_dir: str | Path) -> SceneScore:
             sc.speed_err_last_steady.append(err)
     system = analyze_dir / "system.json"
     if system.exists():  # the same cars: tracks that were their vehicle's after the warm-up
-        per_car = {c["id"]: c.get("speed_kmh") for c in json.loads(system.read_text()).get("cars", [])}
+        cars = {c["id"]: c for c in json.loads(system.read_text()).get("cars", [])}
         for tid, (_, vid) in last.items():
-            if per_car.get(tid) is not None:
-                err = abs(per_car[tid] - float(np.mean(by_id[vid].speed_kmh)))
-                sc.speed_err_car.append(err)
-                if vid in steady:
-                    sc.speed_err_car_steady.append(err)
+            car = cars.get(tid, {})
+            if car.get("speed_kmh") is None:
+                continue
+            err = abs(car["speed_kmh"] - float(np.mean(by_id[vid].speed_kmh)))
+            sc.speed_err_car.append(err)
+            if vid in steady:
+                sc.speed_err_car_steady.append(err)
+            true_own = _true_speed_over(by_id[vid], car.get("frames") or [])
+            if true_own is not None:
+                sc.speed_err_car_own.append(abs(car["speed_kmh"] - true_own))
 
     # --- distance measurement with the calibration analyze used ------------------------------
     _distances(sc, truth, truth_dir, analyze_dir)
@@ -401,6 +410,13 @@ def score_scene(truth_dir: str | Path, analyze_dir: str | Path) -> SceneScore:
             }
         )
     return sc
+
+
+def _true_speed_over(v: VehicleTruth, frames: Sequence[int]) -> float | None:
+    """The vehicle's median true speed (km/h) over ``frames``, those of them it was in; None if none."""
+    index = {f: k for k, f in enumerate(v.frame)}
+    speeds = [v.speed_kmh[index[f]] for f in frames if f in index]
+    return float(np.median(speeds)) if speeds else None
 
 
 def _missed(v: VehicleTruth, visible: set[int], near: set[int], cover: dict[int, float]) -> dict:
@@ -575,6 +591,7 @@ def summarise(scores: list[SceneScore]) -> dict:
         "speed_abs_kmh": _stats(cat("speed_err")),
         "speed_last_abs_kmh": _stats(cat("speed_err_last")),
         "speed_car_abs_kmh": _stats(cat("speed_err_car")),
+        "speed_car_own_abs_kmh": _stats(cat("speed_err_car_own")),
         "speed_last_abs_kmh_steady": _stats(cat("speed_err_last_steady")),
         "speed_car_abs_kmh_steady": _stats(cat("speed_err_car_steady")),
         "position_abs_m": _stats(cat("pos_err")),
@@ -666,6 +683,12 @@ def markdown_table(summary: dict) -> str:
             "Speed per car, `system.json` (median of its frames; km/h)",
             _fmt(s["speed_car_abs_kmh"]["mean"]),
             _fmt(s["speed_car_abs_kmh"]["median"]),
+            "-",
+        ),
+        (
+            "Speed per car against its true speed over the same frames (km/h)",
+            _fmt(s["speed_car_own_abs_kmh"]["mean"]),
+            _fmt(s["speed_car_own_abs_kmh"]["median"]),
             "-",
         ),
         ("Position (m)", _fmt(s["position_abs_m"]["mean"]), _fmt(s["position_abs_m"]["median"]), "-"),

@@ -88,6 +88,9 @@ def test_eval_scores_the_scene_against_truth(rear_end: tuple[Path, Path]) -> Non
     assert s["speed_abs_kmh"]["median"] < 3.0
     assert s["distance_rel_along"]["mean"] < 0.02
     assert s["speed_car_abs_kmh"]["n"] >= 1 and s["speed_car_abs_kmh"]["median"] < 5.0
+    # Against the true speed over the car's own frames: one figure a car, as the whole-run mean's.
+    assert s["speed_car_own_abs_kmh"]["n"] == s["speed_car_abs_kmh"]["n"]
+    assert s["speed_car_own_abs_kmh"]["median"] < 5.0
     assert s["crashes"] == 1 and s["crashes_detected"] + s["crashes_predicted"] >= 1
     assert (out / "speed_error_hist.png").stat().st_size > 1000
 

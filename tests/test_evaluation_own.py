@@ -5,7 +5,8 @@ from __future__ import annotations
 import numpy as np
 import pytest
 
-from service.evaluation import own_track_errors, track_series
+from service.evaluation import _true_speed_over, own_track_errors, track_series
+from service.synth.truth import VehicleTruth
 
 
 def _states(n: int = 50, fps: float = 25.0) -> list[dict]:
@@ -48,3 +49,37 @@ def test_series_are_in_time_order_whatever_the_file_order() -> None:
     states = _states()
     ts, xy, spd = track_series(states[::-1])[1]
     assert np.all(np.diff(ts) > 0) and xy.shape == (50, 2) and np.allclose(spd, 72.0)
+
+
+def _vehicle(speeds: list[float], first_frame: int = 10) -> VehicleTruth:
+    n = len(speeds)
+    return VehicleTruth(
+        id=1,
+        **{"class": "car"},
+        kind="car",
+        length_m=4.5,
+        width_m=1.8,
+        height_m=1.5,
+        colour_bgr=(90, 90, 90),
+        frame=list(range(first_frame, first_frame + n)),
+        t=[f / 25 for f in range(n)],
+        x_m=[0.0] * n,
+        y_m=[0.0] * n,
+        speed_kmh=speeds,
+    )
+
+
+def test_a_cars_true_speed_is_taken_over_the_frames_it_was_measured() -> None:
+    # Braking from 100 to 50 km/h: a car measured only while it went 100 is scored against 100, not
+    # against the mean of a run it was not seen for.
+    v = _vehicle([100.0] * 20 + [50.0] * 20)
+    assert _true_speed_over(v, list(range(10, 25))) == 100.0
+    assert _true_speed_over(v, list(range(40, 50))) == 50.0
+    assert _true_speed_over(v, [28, 29, 30, 31]) == 75.0  # (the median of an even count: the middle two's mean)
+
+
+def test_frames_the_vehicle_was_not_in_count_for_nothing() -> None:
+    v = _vehicle([80.0] * 5 + [60.0] * 5)
+    assert _true_speed_over(v, [0, 1, 2, 17, 18, 19]) == 60.0  # frames 0-2 are before it entered
+    assert _true_speed_over(v, [0, 1, 99]) is None
+    assert _true_speed_over(v, []) is None
