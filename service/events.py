@@ -774,7 +774,7 @@ class EventEngine:
                 continue
             # A prediction is about vehicles still apart and closing; touching ones are the
             # crash detector's business.
-            if pm.gap[i, j] <= cfg.contact_gap_m or pm.closing[i, j] < cfg.predict_min_closing_mps:
+            if pm.gap[i, j] <= cfg.contact_gap_m or self._gap_closing(pm, i, j) < cfg.predict_min_closing_mps:
                 continue
             if pr.contact_s is not None and pr.contact_s < cfg.predict_min_lead_s:
                 continue
@@ -790,6 +790,21 @@ class EventEngine:
             m["horizon_s"] = pr.horizon_s
             m["contact_in_s"] = pr.contact_s
             self._emit(out, key, "crash_predicted", pr.pair, frame, t, pr.danger, pr.location, m)
+
+    @staticmethod
+    def _gap_closing(pm: PairMeasures, i: int, j: int) -> float:
+        """How fast the footprints of pair (i, j) approach, m/s: on a collision course the mean rate at which
+        their gap closes until contact (gap / TTC), else (and at least) the rate at which their centres approach.
+
+        The centres' rate alone misses a sideswipe: side by side, the one drifting across its lane closes the
+        gap at its lateral speed (1-2 m/s) while their centres, a car length apart along the road, barely
+        approach (0.3 m/s in `sideswipe_mast_coming`) or part, when the drifting one is the faster.
+        """
+        closing = float(pm.closing[i, j])
+        ttc = float(pm.ttc[i, j])
+        if math.isfinite(ttc) and ttc > 0:
+            closing = max(closing, pm.exact_gap(i, j) / ttc)
+        return closing
 
     @staticmethod
     def _too_wide(pm: PairMeasures, i: int, j: int, limit: float) -> bool:

@@ -757,3 +757,22 @@ def test_vehicles_placed_worse_than_a_metre_raise_no_conflict():
     for scene, seconds in ((crossing(1.0), 5.0), (near_miss, 6.0)):
         assert of(run(scene, seconds)[0], "conflict")
         assert not of(run(scene, seconds, sigma0_m=1.2)[0], "conflict")
+
+
+def test_a_sideswipe_closes_at_the_drifting_cars_lateral_speed_though_the_centres_barely_approach():
+    # Side by side, a car length apart along the road: car 1, ahead and 1.25 m/s faster, drifts across at
+    # 1.8 m/s into car 2's lane; their sides meet 0.39 s later.  The centres approach at under 0.3 m/s.
+    from service.safety import pair_measures
+
+    rows = [(1, 3.6, 2.5, 24.05, -1.8, 0, 0), (2, 0.0, 0.0, 22.8, 0.0, 0, 0)]
+    batch = make_batch(rows, n_obs=30)
+    pm = pair_measures(batch, DangerConfig())
+    assert pm.closing[0, 1] < DangerConfig().predict_min_closing_mps
+    assert math.isfinite(pm.ttc[0, 1]) and 0.2 < pm.ttc[0, 1] < 0.6
+    closing = EventEngine._gap_closing(pm, 0, 1)
+    assert 1.0 < closing < 2.0  # the gap (about 0.6 m between the rotated footprints) over the TTC
+    assert closing == pytest.approx(pm.exact_gap(0, 1) / pm.ttc[0, 1])
+    # Parting vehicles keep the centres' (negative) rate: no collision course, nothing closes.
+    apart = pair_measures(make_batch([(1, 3.6, 2.5, 24.05, 1.8, 0, 0), (2, 0.0, 0.0, 22.8, 0.0, 0, 0)], 30))
+    assert not math.isfinite(apart.ttc[0, 1])
+    assert EventEngine._gap_closing(apart, 0, 1) == pytest.approx(apart.closing[0, 1]) and apart.closing[0, 1] < 0
