@@ -407,9 +407,18 @@ def score_scene(truth_dir: str | Path, analyze_dir: str | Path) -> SceneScore:
                 "reason": s.reason,
                 "latency_s": min(hits) if hits else None,
                 "in_view": seen_during(by_id[s.id], s.t_stop, np.inf, whole=False),
+                "visible_frac": _visible_while(by_id[s.id], s.t_stop, s.t_stop + STOPPED_LATENCY_S),
             }
         )
     return sc
+
+
+def _visible_while(v: VehicleTruth, t0: float, t1: float) -> float:
+    """The median fraction of true vehicle ``v`` in view over its frames in [t0, t1) (0 if it had none):
+    a wreck standing behind the other, or at the frame's corner, is in the picture but mostly hidden."""
+    t = np.asarray(v.t)
+    sel = (t >= t0) & (t < t1)
+    return round(float(np.median(np.asarray(v.visible_frac)[sel])), 3) if sel.any() else 0.0
 
 
 def _true_speed_over(v: VehicleTruth, frames: Sequence[int]) -> float | None:
@@ -627,6 +636,10 @@ def summarise(scores: list[SceneScore]) -> dict:
         "stopped_reported_within_5s": sum(1 for x in stopped if _reported_in_time(x)),
         "stopped_in_view": sum(x["in_view"] for x in stopped),
         "stopped_in_view_reported_within_5s": sum(1 for x in stopped if x["in_view"] and _reported_in_time(x)),
+        "stopped_half_visible": sum(x["visible_frac"] >= 0.5 for x in stopped),
+        "stopped_half_visible_reported_within_5s": sum(
+            1 for x in stopped if x["visible_frac"] >= 0.5 and _reported_in_time(x)
+        ),
         "per_scene": [
             {
                 "scene": s.scene,
@@ -739,7 +752,9 @@ def markdown_table(summary: dict) -> str:
         f"({_fmt(s['false_crash_alerts_per_hour_steady'], nd=1)} per camera-hour on crash-free scenes; "
         f"{s['crash_site_alerts']} more at a crash site within {CRASH_SITE_S:g} s of the crash, about no true crash). "
         f"Stopped vehicles reported within 5 s: {s['stopped_reported_within_5s']}/{s['stopped_vehicles']} "
-        f"({s['stopped_in_view_reported_within_5s']} of the {s['stopped_in_view']} in the picture while they stood). "
+        f"({s['stopped_in_view_reported_within_5s']} of the {s['stopped_in_view']} in the picture while they stood, "
+        f"{s['stopped_half_visible_reported_within_5s']} of the {s['stopped_half_visible']} at least half in view "
+        f"over their first {STOPPED_LATENCY_S:g} s standing). "
         f"Id switches: {s['id_switches']}. "
         f"Vehicles missed: {s['missed']}, {s['missed_not_estimated']} of them with no estimate near them for half "
         f"their measurable time, {s['missed_fragmented']} near an estimate but on no one track for half of it "

@@ -5,7 +5,7 @@ from __future__ import annotations
 import numpy as np
 import pytest
 
-from service.evaluation import _true_speed_over, own_track_errors, track_series
+from service.evaluation import _true_speed_over, _visible_while, own_track_errors, track_series
 from service.synth.truth import VehicleTruth
 
 
@@ -83,3 +83,12 @@ def test_frames_the_vehicle_was_not_in_count_for_nothing() -> None:
     assert _true_speed_over(v, [0, 1, 2, 17, 18, 19]) == 60.0  # frames 0-2 are before it entered
     assert _true_speed_over(v, [0, 1, 99]) is None
     assert _true_speed_over(v, []) is None
+
+
+def test_a_wreck_hidden_behind_the_other_counts_as_mostly_out_of_view_while_it_stands() -> None:
+    # 25 fps, stopping at 1 s: in view whole until then, a third of it afterwards (behind the other wreck).
+    v = _vehicle([50.0] * 25 + [0.0] * 200, first_frame=0)
+    v.visible_frac = [1.0] * 25 + [0.36] * 200
+    assert _visible_while(v, 1.0, 6.0) == 0.36
+    assert _visible_while(v, 0.0, 0.9) == 1.0
+    assert _visible_while(v, 20.0, 25.0) == 0.0  # (no frames then: gone from the video)
