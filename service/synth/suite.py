@@ -71,7 +71,7 @@ SUITE: tuple[SuiteEntry, ...] = (
 # The held-out suite: the same six scene types on cameras and seeds that no development decision has
 # seen (crashcast's defaults were chosen on SUITE).  Its figures say how the method carries over to
 # cameras it was not tuned on; run it rarely and never tune against it, or it stops saying that.
-# This is the fifth one (2026-12-18).  The first (seeds 101-112, on an overpass 6 degrees off the road's
+# This is the sixth one (2026-12-18).  The first (seeds 101-112, on an overpass 6 degrees off the road's
 # axis, a 5.5 m pole, an 18 m tower with a 38 degree lens and an oblique 11 m mast) was used to choose the
 # motion detector's `inset_px`; the second (seeds 201-212, on a 12.5 m gantry at -20 degrees, an 8 m pole at
 # 28 degrees with a 76 degree lens, a 10.5 m bridge looking back and a 16.5 m mast at -38 degrees) showed
@@ -81,35 +81,43 @@ SUITE: tuple[SuiteEntry, ...] = (
 # conflicts against boxes wider than any vehicle and for the tracks that turned round; the fourth (seeds
 # 401-412, on an 11.5 m gantry at 27 degrees, an 8.5 m pole at -19 degrees, a 10.5 m bridge looking back
 # with a 48 degree lens and a 7.5 m mast at -36 degrees) was looked at for a crash warning lost to a
-# side-by-side merge (README).  None of them holds anything out any more; their seeds are retired.
+# side-by-side merge (README); the fifth (seeds 501-512, on a 13 m overpass at -11 degrees with a 52 degree
+# lens, a 5.8 m pole at 24 degrees with a 72 degree lens, a 9.5 m bridge looking back with a 56 degree lens
+# and a 17 m tower at 8 degrees with a 44 degree lens) was looked at for its false crash warning behind a
+# breakdown.  None of them holds anything out any more; their seeds are retired.
 HOLDOUT_CAMERAS: dict[str, dict] = {
-    "overpass_right": {"height_m": 13.0, "pitch_deg": 20.0, "yaw_deg": -11.0, "roll_deg": 0.5, "fov_deg": 52.0},
-    "pole_short_left": {"height_m": 5.8, "pitch_deg": 7.5, "yaw_deg": 24.0, "roll_deg": -1.0, "fov_deg": 72.0},
-    "bridge_back_wide": {"height_m": 9.5, "pitch_deg": 15.0, "yaw_deg": 166.0, "roll_deg": -0.8, "fov_deg": 56.0},
-    "tower_steep": {"height_m": 17.0, "pitch_deg": 27.0, "yaw_deg": 8.0, "roll_deg": 1.2, "fov_deg": 44.0},
+    "gantry_mid_right": {"height_m": 11.0, "pitch_deg": 16.0, "yaw_deg": -26.0, "roll_deg": 0.8, "fov_deg": 58.0},
+    "pole_mid_left": {"height_m": 7.8, "pitch_deg": 11.0, "yaw_deg": 32.0, "roll_deg": -1.5, "fov_deg": 66.0},
+    "bridge_back_narrow": {"height_m": 11.5, "pitch_deg": 20.0, "yaw_deg": 172.0, "roll_deg": 0.6, "fov_deg": 42.0},
+    "mast_oblique_high": {"height_m": 14.5, "pitch_deg": 21.0, "yaw_deg": -18.0, "roll_deg": -1.0, "fov_deg": 54.0},
 }
 RETIRED_HOLDOUT_SEEDS: tuple[int, ...] = (
     *range(101, 113),
     *range(201, 213),
     *range(301, 313),
     *range(401, 413),
+    *range(501, 513),
 )
 
 _ALL_CAMERAS = {**CAMERAS, **HOLDOUT_CAMERAS}
 
 HOLDOUT: tuple[SuiteEntry, ...] = (
-    SuiteEntry("steady_overpass", "steady", "overpass_right", 501, 20.0),
-    SuiteEntry("steady_poleshort", "steady", "pole_short_left", 502, 20.0),
-    SuiteEntry("following_tower", "following", "tower_steep", 503, 20.0),
-    SuiteEntry("rear_end_overpass_going", "rear_end", "overpass_right", 504, 20.0),
-    SuiteEntry("rear_end_poleshort_coming", "rear_end", "pole_short_left", 505, 20.0, (("event_heading", "coming"),)),
-    SuiteEntry("rear_end_bridgewide_going", "rear_end", "bridge_back_wide", 506, 20.0),
-    SuiteEntry("sideswipe_tower_coming", "sideswipe", "tower_steep", 507, 20.0, (("event_heading", "coming"),)),
-    SuiteEntry("sideswipe_poleshort_going", "sideswipe", "pole_short_left", 508, 20.0, (("event_heading", "going"),)),
-    SuiteEntry("stopped_bridgewide_coming", "stopped", "bridge_back_wide", 509, 25.0, (("event_heading", "coming"),)),
-    SuiteEntry("stopped_overpass_going", "stopped", "overpass_right", 510, 25.0),
-    SuiteEntry("lowlight_poleshort", "lowlight", "pole_short_left", 511, 20.0),
-    SuiteEntry("lowlight_bridgewide", "lowlight", "bridge_back_wide", 512, 15.0),
+    SuiteEntry("steady_gantrymid", "steady", "gantry_mid_right", 601, 20.0),
+    SuiteEntry("steady_polemid", "steady", "pole_mid_left", 602, 20.0),
+    SuiteEntry("following_mastslant", "following", "mast_oblique_high", 603, 20.0),
+    SuiteEntry("rear_end_gantrymid_going", "rear_end", "gantry_mid_right", 604, 20.0),
+    SuiteEntry("rear_end_polemid_coming", "rear_end", "pole_mid_left", 605, 20.0, (("event_heading", "coming"),)),
+    SuiteEntry("rear_end_bridgenarrow_going", "rear_end", "bridge_back_narrow", 606, 20.0),
+    SuiteEntry(
+        "sideswipe_mastslant_coming", "sideswipe", "mast_oblique_high", 607, 20.0, (("event_heading", "coming"),)
+    ),
+    SuiteEntry("sideswipe_polemid_going", "sideswipe", "pole_mid_left", 608, 20.0, (("event_heading", "going"),)),
+    SuiteEntry(
+        "stopped_bridgenarrow_coming", "stopped", "bridge_back_narrow", 609, 25.0, (("event_heading", "coming"),)
+    ),
+    SuiteEntry("stopped_gantrymid_going", "stopped", "gantry_mid_right", 610, 25.0),
+    SuiteEntry("lowlight_polemid", "lowlight", "pole_mid_left", 611, 20.0),
+    SuiteEntry("lowlight_bridgenarrow", "lowlight", "bridge_back_narrow", 612, 15.0),
 )
 
 
