@@ -116,6 +116,12 @@ class DangerConfig(BaseModel):
     )
     impact_min_drop_kmh: NonNeg = Field(20.0, description="... and at least this much ...")
     impact_sustain_s: NonNeg = Field(0.8, description="... and stays that slow this long (box noise does not)")
+    impact_rest_kmh: NonNeg = Field(
+        5.0,
+        description="or, after a contact at least impact_min_drop_kmh hard whose other vehicle is gone from view"
+        " (merged into the wreck's blob), the one left comes to rest, under this, within impact_window_s and"
+        " stays there impact_sustain_s, not queued behind another slow vehicle",
+    )
     impact_mean_decel_mps2: Pos = Field(
         3.5, description="... having lost it at this mean rate since the contact (not gently, as into a queue)"
     )

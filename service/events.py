@@ -329,6 +329,7 @@ class _Contact:
     max_decel: float = 0.0
     max_overlap: float = 0.0  # deepest overlap of the footprints, as a fraction of the smaller one
     slow_since: float | None = None  # since when a vehicle of the pair has lost most of its speed
+    rest_since: float | None = None  # since when the one vehicle of the pair still in view stands (`_rests_alone`)
     fired: bool = False
 
 
@@ -670,7 +671,10 @@ class EventEngine:
                 continue
             if t - c.first_t + 1e-9 < cfg.contact_min_s or c.dv_kmh < cfg.min_impact_dv_kmh:
                 continue
-            if c.slow_since is None and t - c.last_t > cfg.impact_onset_s:
+            # A hard contact after which one of the pair is gone (its blob merged into the other's, the usual
+            # sight of two wrecks) has not "gone on": it waits the whole impact window for the one left to stop.
+            hard_alone = len(present) == 1 and c.dv_kmh >= cfg.impact_min_drop_kmh
+            if c.slow_since is None and t - c.last_t > cfg.impact_onset_s and not hard_alone:
                 del self._contacts[pair]  # they touched and went on: no impact followed
                 continue
             if c.max_overlap > cfg.max_contact_overlap:
@@ -700,6 +704,8 @@ class EventEngine:
                     else max(cfg.impact_rel_speed_frac * c.dv_kmh, drop_kmh)
                 )
                 lost = rel_kmh <= max(allowed, cfg.min_impact_dv_kmh)
+            if not lost and hard_alone and self._rests_alone(c, t, batch, present[0]):
+                lost, c.slow_since = True, c.rest_since  # (sustained from the start of this rest)
             if not lost:
                 # With one of the pair out of view (the wreck hidden in the other's blob, its track lost), the
                 # one left that lost little says nothing of the other: the signature waits, it is not undone.
@@ -714,6 +720,24 @@ class EventEngine:
                         self._vehicles[a].crashed_with.add(b)
                 c.key = key = self._crash_site(key, loc, t)
                 self._emit(out, key, "crash_detected", pair, frame, t, sev, loc, m)
+
+    def _rests_alone(self, c: _Contact, t: float, batch: VehicleBatch, k: int) -> bool:
+        """Whether vehicle ``k``, the one of a hard contact's pair still in view, is at rest: under
+        ``impact_rest_kmh`` and not in a queue behind another slow vehicle (``c.rest_since``: since when).
+
+        A car struck from behind is first pushed on, then brakes, so its speed drops below the one it had
+        before the contact only seconds later, and with the other wreck merged into its blob there is no
+        second track to compare with; coming to rest within the impact window after a contact this hard
+        is the impact's signature."""
+        cfg = self.cfg
+        kmh = batch.speed * KMH
+        slowish = np.nonzero(kmh < cfg.live_speed_kmh)[0]
+        mem = self._vehicles[int(batch.ids[k])]
+        if kmh[k] > cfg.impact_rest_kmh or self._queued(batch, k, slowish, mem):
+            c.rest_since = None
+            return False
+        c.rest_since = t if c.rest_since is None else c.rest_since
+        return True
 
     def _crash_site(self, key: tuple, loc: tuple[float, float], t: float) -> tuple:
         """One incident per crash site: vehicles piling into an open crash nearby update it."""
