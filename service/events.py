@@ -704,7 +704,11 @@ class EventEngine:
                     else max(cfg.impact_rel_speed_frac * c.dv_kmh, drop_kmh)
                 )
                 lost = rel_kmh <= max(allowed, cfg.min_impact_dv_kmh)
-            if not lost and hard_alone and self._rests_alone(c, t, batch, present[0]):
+            if (
+                not lost
+                and hard_alone
+                and self._rests_alone(c, t, batch, present[0], c.pre_kmh[0 if i is not None else 1])
+            ):
                 lost, c.slow_since = True, c.rest_since  # (sustained from the start of this rest)
             if not lost:
                 # With one of the pair out of view (the wreck hidden in the other's blob, its track lost), the
@@ -721,9 +725,11 @@ class EventEngine:
                 c.key = key = self._crash_site(key, loc, t)
                 self._emit(out, key, "crash_detected", pair, frame, t, sev, loc, m)
 
-    def _rests_alone(self, c: _Contact, t: float, batch: VehicleBatch, k: int) -> bool:
-        """Whether vehicle ``k``, the one of a hard contact's pair still in view, is at rest: under
-        ``impact_rest_kmh`` and not in a queue behind another slow vehicle (``c.rest_since``: since when).
+    def _rests_alone(self, c: _Contact, t: float, batch: VehicleBatch, k: int, pre_kmh: float) -> bool:
+        """Whether vehicle ``k``, the one of a hard contact's pair still in view, has come to rest from
+        ``pre_kmh`` before the contact: that was at least ``impact_min_drop_kmh`` (a standing vehicle that a
+        passing one's blob merged with lost nothing), it is now under ``impact_rest_kmh``, and not in a queue
+        behind another slow vehicle (``c.rest_since``: since when).
 
         A car struck from behind is first pushed on, then brakes, so its speed drops below the one it had
         before the contact only seconds later, and with the other wreck merged into its blob there is no
@@ -733,7 +739,7 @@ class EventEngine:
         kmh = batch.speed * KMH
         slowish = np.nonzero(kmh < cfg.live_speed_kmh)[0]
         mem = self._vehicles[int(batch.ids[k])]
-        if kmh[k] > cfg.impact_rest_kmh or self._queued(batch, k, slowish, mem):
+        if pre_kmh < cfg.impact_min_drop_kmh or kmh[k] > cfg.impact_rest_kmh or self._queued(batch, k, slowish, mem):
             c.rest_since = None
             return False
         c.rest_since = t if c.rest_since is None else c.rest_since
