@@ -615,6 +615,8 @@ class EventEngine:
         rec.add(t, m, loc)
 
     def _new_contact(self, t: float, batch: VehicleBatch, pm, i: int, j: int) -> _Contact:
+        if batch.ids[i] > batch.ids[j]:
+            i, j = j, i  # ``pre_kmh`` is read in the pair's order: ascending ids, not the batch's
         dv = float(pm.delta_v[i, j])
         a, b = self._vehicles.get(int(batch.ids[i])), self._vehicles.get(int(batch.ids[j]))
         sp = max(batch.speed[i], batch.speed[j])

@@ -776,3 +776,54 @@ def test_a_sideswipe_closes_at_the_drifting_cars_lateral_speed_though_the_centre
     apart = pair_measures(make_batch([(1, 3.6, 2.5, 24.05, 1.8, 0, 0), (2, 0.0, 0.0, 22.8, 0.0, 0, 0)], 30))
     assert not math.isfinite(apart.ttc[0, 1])
     assert EventEngine._gap_closing(apart, 0, 1) == pytest.approx(apart.closing[0, 1]) and apart.closing[0, 1] < 0
+
+
+T_HIT = 1.0  # a follower at 90 km/h runs into a leader at 36 km/h
+
+
+def _leader_after_hit(tau: float, before: float) -> tuple[float, float, float]:
+    """(distance since the contact, speed, acceleration) of a leader hit at ``before`` m/s, ``tau`` s after: pushed
+    on to 15 m/s over 0.5 s (as a filter sees an impact), then braking at 5 m/s² to rest; 0 when it stood."""
+    if before == 0.0:
+        return 0.0, 0.0, 0.0
+    if tau < 0.5:
+        return before * tau + 5 * tau**2, before + 10 * tau, 10.0
+    u = min(tau - 0.5, 3.0)
+    return 0.5 * before + 1.25 + 15 * u - 2.5 * u**2, max(0.0, 15 - 5 * (tau - 0.5)), -5.0 if tau < 3.5 else 0.0
+
+
+def _hit_then_merged(t: float, leader_before: float = 10.0, standing_ahead: bool = False) -> list[tuple[float, ...]]:
+    """The follower (1) reaches the leader (2) at ``T_HIT``; from 0.12 s after, the two are one blob and only the
+    leader's track is left.  ``standing_ahead``: a third vehicle stands 2 m beyond where the leader comes to rest."""
+    x_hit = 30.0 + leader_before * T_HIT
+    if t < T_HIT:
+        x2, v2, a2 = 30.0 + leader_before * t, leader_before, 0.0
+    else:
+        d, v2, a2 = _leader_after_hit(t - T_HIT, leader_before)
+        x2 = x_hit + d
+    rows: list[tuple[float, ...]] = [(2, x2, 0, v2, 0, a2, 0)]
+    if t < T_HIT + 0.12:
+        rows.append((1, x_hit - L + 25 * (t - T_HIT), 0, 25, 0, 0, 0))
+    if standing_ahead:
+        rows.append((3, x_hit + _leader_after_hit(10.0, leader_before)[0] + L + 2.0, 0, 0, 0, 0, 0))
+    return rows
+
+
+def test_a_car_struck_from_behind_that_comes_to_rest_alone_in_its_blob_is_a_crash():
+    # Pushed on by the impact, the leader is below its 36 km/h again only 1.5 s later and loses 20 km/h of
+    # it at 2 m/s² on average: the fast-drop signature's onset window has passed by then.  Coming to rest
+    # after a contact this hard, the other vehicle gone into its blob, is the impact's signature.
+    alerts, _ = run(_hit_then_merged, 6.0)
+    det = of(alerts, "crash_detected")
+    assert det and det[0].vehicles == [1, 2]
+    assert T_HIT + 3.4 < det[0].t <= T_HIT + 4.4  # at rest (under 5 km/h) from 3.4 s, for impact_sustain_s
+    assert math.dist(det[0].location_m, (30.0 + 10.0 * T_HIT - L / 2, 0.0)) < L  # where they hit
+
+
+def test_no_crash_when_the_one_left_was_standing_or_stops_in_a_queue():
+    # A standing car whose blob a passing one merged with lost no speed: nothing to read as an impact ...
+    standing, _ = run(lambda t: _hit_then_merged(t, leader_before=0.0), 6.0)
+    assert of(standing, "crash_detected") == []
+    # ... and one that comes to rest behind another standing vehicle waits in a queue.
+    queued, _ = run(lambda t: _hit_then_merged(t, standing_ahead=True), 6.0)
+    assert of(queued, "crash_detected") == []
