@@ -330,6 +330,7 @@ class _Contact:
     max_overlap: float = 0.0  # deepest overlap of the footprints, as a fraction of the smaller one
     slow_since: float | None = None  # since when a vehicle of the pair has lost most of its speed
     rest_since: float | None = None  # since when the one vehicle of the pair still in view stands (`_rests_alone`)
+    approached: bool = False  # seen apart and closing just before: a conflict or crash warning of the pair was open
     fired: bool = False
 
 
@@ -630,6 +631,11 @@ class EventEngine:
                 v = max(v, mem.prev_speed)
             pre.append(v * KMH)
         sp = max(sp, *(p / KMH for p in pre))
+        pair = (int(batch.ids[i]), int(batch.ids[j]))
+        approached = any(
+            (inc := self._incidents.get((kind, *pair))) is not None and t - inc.last_t <= self.cfg.incident_close_s
+            for kind in ("conflict", "crash_predicted")
+        )
         return _Contact(
             first_t=t,
             last_t=t,
@@ -638,6 +644,7 @@ class EventEngine:
             pre_kmh=(pre[0], pre[1]),
             where=self._mid(batch, i, j),
             opposing=bool(pm.angle[i, j] >= self.cfg.opposite_min_deg),
+            approached=approached,
         )
 
     def _crash_detected(self, out, frame, t, batch: VehicleBatch, pm, index: dict[int, int]) -> None:
@@ -679,8 +686,12 @@ class EventEngine:
             if c.slow_since is None and t - c.last_t > cfg.impact_onset_s and not hard_alone:
                 del self._contacts[pair]  # they touched and went on: no impact followed
                 continue
-            if c.max_overlap > cfg.max_contact_overlap:
-                continue  # one outline inside another: a blob of a bigger vehicle, not a second one hitting it
+            # One outline inside another is a blob of a bigger vehicle, not a second one hitting it, unless the
+            # two were seen apart and closing just before: then it is the wrecks' merged blob, and only the
+            # one left coming to rest can tell (its outline no longer says where either is).
+            deep = c.max_overlap > cfg.max_contact_overlap
+            if deep and not (hard_alone and c.approached):
+                continue
             # The impact signature: a vehicle of the pair keeps most of its speed lost.  Box noise
             # and blobs merging in the image make momentary overlaps and speed dips, not this.
             # It must also come fast: a car slowing gently into a queue behind a stopped one
@@ -689,7 +700,7 @@ class EventEngine:
             drop_kmh = 0.0
             elapsed = max(t - c.first_t, 1e-3)
             for n, k in enumerate((i, j)):
-                if k is not None:
+                if k is not None and not deep:
                     p, v = c.pre_kmh[n], float(batch.speed[k]) * KMH
                     big = p - v >= max(cfg.impact_min_drop_kmh, cfg.impact_drop_frac * p)
                     fast = c.slow_since is not None or (p - v) / KMH / elapsed >= cfg.impact_mean_decel_mps2

@@ -827,3 +827,33 @@ def test_no_crash_when_the_one_left_was_standing_or_stops_in_a_queue():
     # ... and one that comes to rest behind another standing vehicle waits in a queue.
     queued, _ = run(lambda t: _hit_then_merged(t, standing_ahead=True), 6.0)
     assert of(queued, "crash_detected") == []
+
+
+def test_wrecks_whose_outlines_merged_into_one_are_a_crash_when_they_were_seen_closing_before():
+    # The merged blob gives both tracks the leader's footprint for the frames before one is dropped: one
+    # outline inside the other, which alone reads as a bigger vehicle's blob.  These two were apart and
+    # closing (a conflict, a crash warning) just before, so the one left coming to rest is the crash.
+    def merged(t: float) -> list[tuple[float, ...]]:
+        rows = _hit_then_merged(t)
+        if T_HIT <= t < T_HIT + 0.12:
+            rows[1] = (1, rows[0][1], 0, 25, 0, 0, 0)  # (the follower on the leader's footprint)
+        return rows
+
+    alerts, engine = run(merged, 6.0)
+    assert of(alerts, "conflict") and of(alerts, "crash_predicted")
+    det = of(alerts, "crash_detected")
+    assert det and det[0].vehicles == [1, 2] and T_HIT + 3.4 < det[0].t <= T_HIT + 4.4
+
+
+def test_two_tracks_on_one_outline_from_the_start_are_no_crash_when_one_of_them_stops():
+    # Two tracks on one vehicle's blob (a truck's outline and a part of it), the second with a wrong velocity,
+    # never apart: when the part's track is dropped and the vehicle comes to rest, nothing crashed.
+    def one_blob(t: float) -> list[tuple[float, ...]]:
+        d, v, a = _leader_after_hit(max(t - T_HIT, 0.0), 10.0) if t >= T_HIT else (10.0 * t - 10.0 * T_HIT, 10.0, 0.0)
+        rows: list[tuple[float, ...]] = [(2, 40.0 + d, 0, v, 0, a, 0)]
+        if t < T_HIT + 0.12:
+            rows.append((1, 40.0 + d, 0, 25, 0, 0, 0))
+        return rows
+
+    alerts, _ = run(one_blob, 6.0)
+    assert of(alerts, "crash_detected") == []
