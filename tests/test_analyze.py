@@ -322,8 +322,14 @@ def test_eval_counts_the_crashes_and_stops_the_camera_could_see() -> None:
     stop = {"id": 1, "reason": "crash", "latency_s": 2.0}
     sc = SceneScore(scene="x", duration_s=10.0)
     sc.crashes = [{**crash, "in_view": True, "predicted": True, "lead_time_s": 0.6}, {**crash, "in_view": False}]
-    sc.stopped = [{**stop, "in_view": True}, {**stop, "in_view": True, "latency_s": None}, {**stop, "in_view": False}]
+    sc.stopped = [
+        {**stop, "in_view": True, "visible_frac": 0.9},
+        {**stop, "in_view": True, "latency_s": None, "visible_frac": 0.6},
+        {**stop, "in_view": False, "visible_frac": 0.0},
+        {**stop, "in_view": True, "visible_frac": 0.3},  # behind the other wreck, yet reported
+    ]
     s = summarise([sc])
     assert (s["crashes"], s["crashes_in_view"], s["crashes_in_view_predicted"]) == (2, 1, 1)
-    assert (s["stopped_vehicles"], s["stopped_in_view"], s["stopped_in_view_reported_within_5s"]) == (3, 2, 1)
-    assert s["stopped_reported_within_5s"] == 2
+    assert (s["stopped_vehicles"], s["stopped_in_view"], s["stopped_in_view_reported_within_5s"]) == (4, 3, 2)
+    assert s["stopped_reported_within_5s"] == 3
+    assert (s["stopped_half_visible"], s["stopped_half_visible_reported_within_5s"]) == (2, 1)
