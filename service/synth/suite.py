@@ -84,7 +84,8 @@ SUITE: tuple[SuiteEntry, ...] = (
 # side-by-side merge (README); the fifth (seeds 501-512, on a 13 m overpass at -11 degrees with a 52 degree
 # lens, a 5.8 m pole at 24 degrees with a 72 degree lens, a 9.5 m bridge looking back with a 56 degree lens
 # and a 17 m tower at 8 degrees with a 44 degree lens) was looked at for its false crash warning behind a
-# breakdown.  None of them holds anything out any more; their seeds are retired.
+# breakdown and for a rear-end crash warned of but not detected.  None of them holds anything out any more;
+# their seeds are retired.
 HOLDOUT_CAMERAS: dict[str, dict] = {
     "gantry_mid_right": {"height_m": 11.0, "pitch_deg": 16.0, "yaw_deg": -26.0, "roll_deg": 0.8, "fov_deg": 58.0},
     "pole_mid_left": {"height_m": 7.8, "pitch_deg": 11.0, "yaw_deg": 32.0, "roll_deg": -1.5, "fov_deg": 66.0},
