@@ -692,20 +692,8 @@ class EventEngine:
             deep = c.max_overlap > cfg.max_contact_overlap
             if deep and not (hard_alone and c.approached):
                 continue
-            # The impact signature: a vehicle of the pair keeps most of its speed lost.  Box noise
-            # and blobs merging in the image make momentary overlaps and speed dips, not this.
-            # It must also come fast: a car slowing gently into a queue behind a stopped one
-            # (whose footprints touch through box noise) is no impact.
-            lost = False
-            drop_kmh = 0.0
-            elapsed = max(t - c.first_t, 1e-3)
-            for n, k in enumerate((i, j)):
-                if k is not None and not deep:
-                    p, v = c.pre_kmh[n], float(batch.speed[k]) * KMH
-                    big = p - v >= max(cfg.impact_min_drop_kmh, cfg.impact_drop_frac * p)
-                    fast = c.slow_since is not None or (p - v) / KMH / elapsed >= cfg.impact_mean_decel_mps2
-                    lost |= big and fast
-                    drop_kmh = max(drop_kmh, p - v)
+            # (a merged blob's outline says nothing of either vehicle's speed: only the rest below can tell)
+            lost, drop_kmh = (False, 0.0) if deep else self._speed_lost(c, t, batch, i, j)
             if lost and i is not None and j is not None:
                 # A collision changes the pair's relative motion: they end up moving alike, or (side by
                 # side) one stops, a sideswiped car spinning out.  Vehicles whose speed difference at
@@ -737,6 +725,27 @@ class EventEngine:
                         self._vehicles[a].crashed_with.add(b)
                 c.key = key = self._crash_site(key, loc, t)
                 self._emit(out, key, "crash_detected", pair, frame, t, sev, loc, m)
+
+    def _speed_lost(
+        self, c: _Contact, t: float, batch: VehicleBatch, i: int | None, j: int | None
+    ) -> tuple[bool, float]:
+        """(whether a vehicle of the pair has lost most of its pre-contact speed, fast; the largest drop, km/h).
+
+        The impact signature: a vehicle of the pair keeps most of its speed lost.  Box noise and blobs merging
+        in the image make momentary overlaps and speed dips, not this.  It must also come fast: a car slowing
+        gently into a queue behind a stopped one (whose footprints touch through box noise) is no impact.
+        """
+        cfg = self.cfg
+        lost, drop_kmh = False, 0.0
+        elapsed = max(t - c.first_t, 1e-3)
+        for n, k in enumerate((i, j)):
+            if k is not None:
+                p, v = c.pre_kmh[n], float(batch.speed[k]) * KMH
+                big = p - v >= max(cfg.impact_min_drop_kmh, cfg.impact_drop_frac * p)
+                fast = c.slow_since is not None or (p - v) / KMH / elapsed >= cfg.impact_mean_decel_mps2
+                lost |= big and fast
+                drop_kmh = max(drop_kmh, p - v)
+        return lost, drop_kmh
 
     def _rests_alone(self, c: _Contact, t: float, batch: VehicleBatch, k: int, pre_kmh: float) -> bool:
         """Whether vehicle ``k``, the one of a hard contact's pair still in view, has come to rest from
