@@ -26,6 +26,17 @@ def edge_stop(tmp_path_factory: pytest.TempPathFactory) -> Path:
     return scene
 
 
+@pytest.fixture(scope="module")
+def edge_takeover(tmp_path_factory: pytest.TempPathFactory) -> Path:
+    # Another such breakdown (seed 13), where the passing car's track takes the stopped car's blob over.
+    scene = tmp_path_factory.mktemp("edge_takeover")
+    spec = make_scene(
+        "stopped", seed=13, duration=14.0, width=960, height=540, event_place=0.04, event_heading="coming"
+    )
+    render_scene(spec, scene, progress=False)
+    return scene
+
+
 def _ghost_frames(scene: Path, out: Path, config: PipelineConfig) -> list[tuple[int, int, float]]:
     """(frame, id, metres) of reported vehicles more than 10 m from every vehicle in view in the last
     0.5 s (a track that lost its vehicle at the frame's edge is reported for 5 more frames)."""
@@ -48,18 +59,19 @@ def _ghost_frames(scene: Path, out: Path, config: PipelineConfig) -> list[tuple[
     return ghosts
 
 
-def test_a_coasting_vehicle_the_camera_contradicts_is_not_reported(edge_stop: Path, tmp_path: Path) -> None:
-    # Unchecked, the track that took the stopped car's still blob coasts on the road at the other
-    # car's 98 km/h, for seconds, to 100 m behind the camera.  And a far track near the horizon, whose
-    # box grown by its size spans hundreds of metres of road, coasts from 217 to 370 m at 112 km/h
-    # unless an estimate beyond the range the camera can measure is not reported.  A young track on a far
-    # blob it cannot measure coasts at 121 m, 10-13 m from any vehicle, unless an estimate vaguer than a
-    # fix that would be used (2.5 m) is not reported: 0.16 s after its last fix it is.  (The stopped
-    # car's track coasts only when its cut box is not measured, `measure_cut`.)
+def test_a_coasting_vehicle_the_camera_contradicts_is_not_reported(edge_takeover: Path, tmp_path: Path) -> None:
+    # Unchecked, the track of the car passing the stopped one takes the stopped car's still blob at the
+    # frame's edge, loses it, and coasts on the road at its 105 km/h for almost 4 s, to 111 m behind the
+    # camera, while its box stays on the blob.  A coasting box the camera shows empty or elsewhere
+    # (`coast_box_margin`) is not reported: without that check alone, the same 95 frames of it come
+    # back.  (The stopped car's track coasts only when its cut box is not measured, `measure_cut`.)  On
+    # the first breakdown, seed 1, the checks also stopped a far track near the horizon and a young one on
+    # a far blob; since the renderer draws exact silhouettes (they were 0.6 px too large all round), that
+    # scene makes no ghost at all.
     plain = PipelineConfig(coast_box_margin=None, measure_cut=False)
-    unchecked = _ghost_frames(edge_stop, tmp_path / "unchecked", plain)
+    unchecked = _ghost_frames(edge_takeover, tmp_path / "unchecked", plain)
     assert len(unchecked) > 50 and max(d for *_, d in unchecked) > 50.0
-    assert _ghost_frames(edge_stop, tmp_path / "checked", PipelineConfig()) == []
+    assert _ghost_frames(edge_takeover, tmp_path / "checked", PipelineConfig()) == []
 
 
 def test_a_car_that_breaks_down_at_the_frames_edge_is_reported_stopped(edge_stop: Path, tmp_path: Path) -> None:

@@ -2,7 +2,9 @@
 
 Vehicles are shaded boxes (Lambert faces, a darker window band, lights), drawn with the
 painter's algorithm; an id buffer drawn in the same order gives each vehicle's visible
-fraction.  Truth and pixels come from the same state, so they agree exactly.
+fraction.  Truth and pixels come from the same state, so they agree exactly: vehicles and
+shadows are drawn with exact coverage (`composite_polygons`, `darken_polygons`), each pixel
+taking the share of it that a polygon covers.
 """
 
 from __future__ import annotations
@@ -39,6 +41,105 @@ from service.synth.vehicles import boxes3d, footprints
 NEAR = 0.2  # metres: geometry closer to the camera plane is clipped
 SHIFT = 4  # sub-pixel bits for cv2 polygon filling
 SCALE = float(1 << SHIFT)
+# Vehicles and shadows are drawn at this many samples per pixel side and averaged down: each pixel takes the
+# share of it that the polygon covers.  (OpenCV's anti-aliased fill draws a one-pixel anti-aliased line
+# round the filled polygon, which moved every outline about 0.6 px outwards of the geometry the truth
+# records: far away, a metre of road.)  Windows larger than `SUPERSAMPLE_BUDGET` canvas pixels at that rate
+# (vehicles near the camera, where a fraction of a pixel is millimetres) take fewer samples.
+SUPERSAMPLE = 4
+SUPERSAMPLE_BUDGET = 2_400_000
+
+
+def _roi(polys: list[np.ndarray], w: int, h: int) -> tuple[int, int, int, int, int] | None:
+    """Integer pixel window (x0, y0, x1, y1) holding polygons (k,2) of float pixels, inside a w x h frame,
+    and the samples per pixel side to draw it with."""
+    allp = np.concatenate(polys)
+    x0, y0 = (max(int(math.floor(v)) - 1, 0) for v in allp.min(axis=0))
+    x1 = min(int(math.ceil(allp[:, 0].max())) + 2, w)
+    y1 = min(int(math.ceil(allp[:, 1].max())) + 2, h)
+    if x1 <= x0 or y1 <= y0:
+        return None
+    ss = max(1, min(SUPERSAMPLE, int(math.sqrt(SUPERSAMPLE_BUDGET / ((x1 - x0) * (y1 - y0))))))
+    return x0, y0, x1, y1, ss
+
+
+def inset_convex(polys: np.ndarray, d: float) -> np.ndarray:
+    """Convex polygons (B,k,2) (or one, (k,2)), either winding, with every edge moved ``d`` inwards (the
+    vertices where the moved neighbouring edges meet).  Polygons too thin for it, or degenerate, stay."""
+    p = np.asarray(polys, dtype=np.float64)
+    one = p.ndim == 2
+    p = p[None] if one else p
+    k = p.shape[1]
+    if k < 3:
+        return p[0] if one else p
+    nxt, prv = (np.arange(k) + 1) % k, (np.arange(k) - 1) % k
+    e = p[:, nxt] - p  # edge i: vertex i -> i+1
+    ln = np.hypot(e[..., 0], e[..., 1])
+    area2 = np.sum(p[..., 0] * p[:, nxt, 1] - p[:, nxt, 0] * p[..., 1], axis=1)
+    with np.errstate(divide="ignore", invalid="ignore"):
+        n = np.sign(area2)[:, None, None] * np.stack([-e[..., 1], e[..., 0]], axis=-1) / ln[..., None]
+        c = np.einsum("bij,bij->bi", n, p) + d  # moved edge i: n_i . x = c_i
+        na, ca = n[:, prv], c[:, prv]  # edge i-1, the other one through vertex i
+        det = na[..., 0] * n[..., 1] - na[..., 1] * n[..., 0]
+        out = np.stack([(ca * n[..., 1] - c * na[..., 1]) / det, (na[..., 0] * c - n[..., 0] * ca) / det], axis=-1)
+        kept = np.einsum("bij,bij->bi", out[:, nxt] - out, e)
+    # Degenerate (a zero edge, parallel neighbours) or thinner than 2d (a moved edge turns round).
+    ok = (area2 != 0) & np.all(ln > 0, axis=1) & np.all(np.abs(det) > 1e-9, axis=1) & np.all(kept > 0, axis=1)
+    out = np.where(ok[:, None, None], out, p)
+    return out[0] if one else out
+
+
+def _supersampled(polys: list[np.ndarray], x0: int, y0: int, ss: int) -> list[np.ndarray]:
+    """Fixed-point polygons for the ``ss``-times canvas of the window at (x0, y0): pixel centres stay
+    centres.  OpenCV's fill takes in every canvas pixel the outline touches, half a canvas pixel beyond the
+    polygon, so its edges are moved in by that much (in one batch per vertex count)."""
+    out: list[np.ndarray] = [np.empty(0)] * len(polys)
+    for k in {len(q) for q in polys}:
+        idx = [i for i, q in enumerate(polys) if len(q) == k]
+        batch = inset_convex(np.clip(np.stack([polys[i] for i in idx]), -4e4, 4e4), 0.5 / ss)
+        q = np.round(((batch - (x0, y0) + 0.5) * ss - 0.5) * SCALE).astype(np.int32)
+        for j, i in enumerate(idx):
+            out[i] = q[j]
+    return out
+
+
+def composite_polygons(img: np.ndarray, polys: list[np.ndarray], colours: list[tuple[float, float, float]]) -> None:
+    """Paint convex polygons (k,2 float pixels), later over earlier, onto ``img`` (BGR uint8) in place, each
+    pixel blended by the exact share of it they cover (to 1/`SUPERSAMPLE` of a pixel)."""
+    h, w = img.shape[:2]
+    win = _roi(polys, w, h) if polys else None
+    if win is None:
+        return
+    x0, y0, x1, y1, ss = win
+    size = ((y1 - y0) * ss, (x1 - x0) * ss)
+    col = np.zeros((*size, 3), np.uint8)
+    cover = np.zeros(size, np.uint8)
+    for q, c in zip(_supersampled(polys, x0, y0, ss), colours, strict=True):
+        cv2.fillConvexPoly(col, q, tuple(float(v) for v in c), cv2.LINE_8, SHIFT)
+        cv2.fillConvexPoly(cover, q, 255, cv2.LINE_8, SHIFT)
+    down = (x1 - x0, y1 - y0)
+    # The canvas is black outside the polygons, so its average is the colour already weighted by cover.
+    paint = cv2.resize(col, down, interpolation=cv2.INTER_AREA).astype(np.float32)
+    alpha = cv2.resize(cover, down, interpolation=cv2.INTER_AREA).astype(np.float32) * (1.0 / 255.0)
+    sub = img[y0:y1, x0:x1]
+    sub[:] = np.clip(sub * (1.0 - alpha[..., None]) + paint + 0.5, 0, 255).astype(np.uint8)
+
+
+def darken_polygons(img: np.ndarray, polys: list[np.ndarray], strengths: list[int]) -> None:
+    """Multiply ``img`` (BGR uint8) in place by ``(255 - strength) / 255`` inside each polygon (k,2 float
+    pixels; later ones replace earlier where they overlap), pixels by the share covered (`composite_polygons`)."""
+    h, w = img.shape[:2]
+    win = _roi(polys, w, h) if polys else None
+    if win is None:
+        return
+    x0, y0, x1, y1, ss = win
+    keep = np.full(((y1 - y0) * ss, (x1 - x0) * ss), 255, np.uint8)
+    for q, strength in zip(_supersampled(polys, x0, y0, ss), strengths, strict=True):
+        cv2.fillConvexPoly(keep, q, 255 - strength, cv2.LINE_8, SHIFT)
+    keep = cv2.resize(keep, (x1 - x0, y1 - y0), interpolation=cv2.INTER_AREA)
+    sub = img[y0:y1, x0:x1]
+    sub[:] = cv2.multiply(sub, cv2.cvtColor(keep, cv2.COLOR_GRAY2BGR), scale=1.0 / 255.0)
+
 
 # faces: (corner indices, outward normal in the vehicle frame [forward, left, up])
 FACES = {
@@ -153,14 +254,9 @@ class FrameRenderer:
                 return None
         px = pc[:, :2] * (self._f / pc[:, 2:3]) + self._pp
         # keep coordinates in a range cv2 accepts after the sub-pixel shift
-        px = np.clip(px, -4 * self.w, 5 * self.w)
-        return np.round(px * SCALE).astype(np.int32)
+        return np.clip(px, -4 * self.w, 5 * self.w)
 
     # -- drawing --------------------------------------------------------------------
-    def _fill(self, img: np.ndarray, world_pts: np.ndarray, colour) -> None:
-        p = self._poly_px(world_pts)
-        if p is not None:
-            cv2.fillConvexPoly(img, p, tuple(float(c) for c in colour), cv2.LINE_AA, SHIFT)
 
     def _shadow(self, img: np.ndarray, v: VehicleView) -> None:
         """Cast shadow (sun) and contact shadow (ambient occlusion), darkened in one ROI pass."""
@@ -178,19 +274,8 @@ class FrameRenderer:
         p = self._poly_px(c + (fp - c) * np.array([1.06, 1.06, 0.0]))
         if p is not None:
             polys.append((p, 140 if not self.night else 102))
-        if not polys:
-            return
-        allp = np.concatenate([q for q, _ in polys])
-        x0, y0 = np.maximum(allp.min(axis=0) // int(SCALE) - 1, 0)
-        x1, y1 = np.minimum(allp.max(axis=0) // int(SCALE) + 2, [self.w, self.h])
-        if x1 <= x0 or y1 <= y0:
-            return
-        keep = np.full((y1 - y0, x1 - x0), 255, np.uint8)
-        off = np.array([x0, y0], np.int32) * int(SCALE)
-        for q, strength in polys:  # the contact shadow (darker) is drawn last, over the cast one
-            cv2.fillConvexPoly(keep, q - off, 255 - strength, cv2.LINE_AA, SHIFT)
-        sub = img[y0:y1, x0:x1]
-        sub[:] = cv2.multiply(sub, cv2.cvtColor(keep, cv2.COLOR_GRAY2BGR), scale=1.0 / 255.0)
+        if polys:
+            darken_polygons(img, [q for q, _ in polys], [k for _, k in polys])
 
     def _shade(self, colour: np.ndarray, normal: np.ndarray, haze: float) -> tuple[float, float, float]:
         if self.night:
@@ -254,15 +339,18 @@ class FrameRenderer:
         if v.box_px is not None:
             allw = np.concatenate([p for p, _ in polys])
             pc = allw @ self.cam.R.T + self.cam.t
-            uv = pc[:, :2] * (self.cam.focal / pc[:, 2:3]) + np.array(self.cam.pp)
-            ipx = np.round(np.clip(uv, -4 * self.w, 5 * self.w) * SCALE).astype(np.int32)
-            k = 0
-            for p, col in polys:
-                cv2.fillConvexPoly(img, ipx[k : k + len(p)], col, cv2.LINE_AA, SHIFT)
-                k += len(p)
+            uv = np.clip(pc[:, :2] * (self.cam.focal / pc[:, 2:3]) + np.array(self.cam.pp), -4 * self.w, 5 * self.w)
+            cuts = np.cumsum([len(p) for p, _ in polys])[:-1]
+            px_polys = np.split(uv, cuts)
+            colours = [c for _, c in polys]
         else:
+            px_polys, colours = [], []
             for p, col in polys:
-                self._fill(img, p, col)
+                q = self._poly_px(p)
+                if q is not None:
+                    px_polys.append(q)
+                    colours.append(col)
+        composite_polygons(img, px_polys, colours)
         for p, col, r in lights:
             self._light(img, p, col, r)
 
