@@ -24,13 +24,15 @@ by `inset_px` full-resolution pixels along its normal (`inset_outline`).  On the
 development-suite scenes the smoothed outlines' top lay 0.6-1.5 px above the hull of the true box corners
 and their bottom 0.5-1.8 px below it (medians by distance; `tests/test_detect_motion.py` measures 1.5 px on
 its scene).  0.5 px is about half of that: the reach varies with contrast and blur, 1 px lost wrecks'
-stopped-vehicle reports on a held-out camera, and 1.5 px cuts small blobs apart (README, the suite).
+stopped-vehicle reports on a held-out camera, and 1.5 px cuts small blobs apart (README, the suite).  Those
+renders drew every silhouette about 0.6 px too large themselves (OpenCV's anti-aliased fill); on the exact
+ones 0.5 px still gave the development suite its best position (README, "Exact silhouettes").
 
 Optionally (`refine=True`) each outline is redrawn at full resolution inside its box: the frame is compared
 with the model's background image (upsampled) and shadow-coloured pixels (darker than the background by a
 similar ratio in every channel) are dropped.  It helps on hard-edged renderings but on the synthetic world's
-anti-aliased, compressed video it widens boxes by about a pixel (the soft edge passes the threshold), so it
-is off by default; see bench/detectors.py for both.
+compressed video it widens boxes (the soft edge passes the threshold: on the exact renders' lone cars of
+`steady_pole` 40-120 m away, their sides by 2-3 px), so it is off by default; see bench/detectors.py for both.
 
 Warm-up: the first `warmup_s` seconds are collected and the background is seeded with their per-pixel
 median, or where vehicles covered a pixel most of the time (dense traffic; the far end of a lane, where
