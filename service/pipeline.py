@@ -102,6 +102,13 @@ class PipelineConfig:
     reverse_min_fixes: int = 5
     reverse_min_speed_mps: float = 5.0
     reverse_sigmas: float = 4.0
+    # Far away a fix's steps are too noisy for that test (at 170 m fixes lie metres apart), yet the
+    # course shows it: a track whose kinematic velocity ran with one course along the road at
+    # `reverse_min_speed_mps` or faster for `reverse_course_s` (at its fixes) and then runs against
+    # it as fast has taken over a vehicle going the other way (a track that lost its vehicle far down
+    # the road, where both directions' blobs lie a few pixels apart, and took an oncoming one).  It gets a
+    # new id as above, its course starting from its fixes of the last `reverse_window_s`.  0 disables.
+    reverse_course_s: float = 1.0
     # A track starting where a lost vehicle was due (the tracker lost it: its image box drifted while
     # it was missed for a few frames, or hidden in another's blob) is that vehicle: its first fix
     # within `relink_chi2` (squared Mahalanobis, 2 dof: 99 %) of the lost vehicle's predicted
@@ -125,6 +132,9 @@ class PipelineConfig:
         n = self.reverse_min_fixes
         if not isinstance(n, int) or isinstance(n, bool) or n < 3:
             raise ValueError(f"PipelineConfig.reverse_min_fixes must be an integer >= 3 (two steps), got {n!r}")
+        c = self.reverse_course_s
+        if not (isinstance(c, int | float) and math.isfinite(c) and c >= 0):
+            raise ValueError(f"PipelineConfig.reverse_course_s must be a number of seconds >= 0, got {c!r}")
         for name in ("reverse_min_speed_mps", "reverse_sigmas"):
             v = getattr(self, name)
             if not (isinstance(v, int | float) and math.isfinite(v) and v > 0):
@@ -183,6 +193,11 @@ class VehicleRecord:
     far_fixes: list[tuple[float, np.ndarray, np.ndarray]] = field(default_factory=list)
     # The fixes handed to the kinematics in the last `reverse_window_s`: (t, centre, noise).
     recent: list[tuple[float, np.ndarray, np.ndarray]] = field(default_factory=list)
+    # The vehicle's course along the road (+1 / -1; 0: none yet), once its velocity held it
+    # (`reverse_course_s`), and the run of fixes towards one: its sign and since when.
+    course: int = 0
+    heading: int = 0
+    heading_since: float = 0.0
 
 
 @dataclass
@@ -497,6 +512,7 @@ class CameraPipeline:
             measured[new] = measured.pop(old)
             rec = self.records[new] = self.records.pop(old)
             rec.dims, rec.size_rejects = [], 0  # the size it learnt was the other vehicle's
+            rec.course = rec.heading = 0  # ... and so was the course
             self.kinematics.forget([old])
             for t_h, xy_h, noise_h in held:  # the new vehicle's course starts with its held fixes
                 self._update_kinematics(np.array([new]), t_h, xy_h[None], [noise_h])
@@ -514,6 +530,8 @@ class CameraPipeline:
                     while recent and recent[0][0] < since:
                         del recent[0]
                     recent.append((t, c, noise))
+                if self.config.reverse_course_s > 0:
+                    self._follow_course(ids, t)
         elif self._clock_behind(t):
             # No fix this frame: the vehicles that coast are still reported where they are now, not
             # where the last fix of any vehicle left the clock.
@@ -667,13 +685,22 @@ class CameraPipeline:
         )
         last_step = (last[:, 2] - last[:, 1]) / (t - last[:, 0]) * np.sign(course)
         moving = (np.abs(course) >= cfg.reverse_min_speed_mps) & (last_step <= -cfg.reverse_min_speed_mps)
+        kept = np.array([self.records[i].course for i in ids]) if cfg.reverse_course_s > 0 else np.zeros(len(ids))
+        # Against the course it kept: turned round already (the kinematics followed the other vehicle).
+        turned = kept * course <= -cfg.reverse_min_speed_mps
+        out: dict[int, list[tuple[float, np.ndarray, np.ndarray]]] = {
+            i: [f for f in self.records[i].recent if f[0] >= since]
+            for i, m in zip(ids, turned.tolist(), strict=True)
+            if m
+        }
+        moving &= ~turned
         windows = {
             i: w
             for i, m in zip(ids, moving.tolist(), strict=True)
             if m and len(w := [f for f in self.records[i].recent if f[0] >= since]) + 1 >= cfg.reverse_min_fixes
         }
         if not windows:
-            return {}
+            return out
         course = course[[k for k, i in enumerate(ids) if i in windows]]
         ids = list(windows)
         # (time, along-road position, its std) of each window's fixes and this frame's, NaN-padded in front
@@ -698,13 +725,25 @@ class CameraPipeline:
             rev = (against >= cfg.reverse_min_speed_mps) & (
                 against * np.sqrt(n_steps) >= cfg.reverse_sigmas * _row_medians(noise, n_steps)
             )
-        out: dict[int, list[tuple[float, np.ndarray, np.ndarray]]] = {}
         for r in np.flatnonzero(rev).tolist():
             # The vehicle's own fixes: those after the last step with the course (step j joins fixes j, j + 1).
             with_course = np.flatnonzero(step[r, start[r] :] >= 0)
             first = with_course[-1] + 2 if with_course.size else 0
             out[ids[r]] = windows[ids[r]][first:]
         return out
+
+    def _follow_course(self, ids: np.ndarray, t: float) -> None:
+        """Each measured track's run of velocities towards one direction along the road, and its course
+        once the run lasted `reverse_course_s` (see `_reversed`)."""
+        cfg = self.config
+        vx = self.kinematics.state(ids).vel[:, 0]
+        sign = np.where(np.abs(vx) >= cfg.reverse_min_speed_mps, np.sign(vx), 0.0).astype(np.int64)
+        for i, s in zip(ids.tolist(), sign.tolist(), strict=True):
+            rec = self.records[i]
+            if s != rec.heading:
+                rec.heading, rec.heading_since = s, t
+            elif s and not rec.course and t - rec.heading_since >= cfg.reverse_course_s:
+                rec.course = s
 
     def _switched(
         self, measured: dict[int, tuple[np.ndarray, np.ndarray]], t: float

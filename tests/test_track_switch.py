@@ -138,7 +138,8 @@ class _StaleCamera:
 
 def test_after_a_long_coast_a_far_fix_is_another_vehicle_whatever_the_spread() -> None:
     """A young track's course, run on for a second unseen, is spread over metres: B's fixes lie within its
-    5 sigmas, so without `switch_stale_s` A's id goes on with B and its speed swings through zero."""
+    5 sigmas, so without `switch_stale_s` A's id goes on with B and its speed swings through zero (or, with
+    the course rule, `reverse_course_s`, until its velocity has turned round: that one is off here)."""
     cal = edge_calibration()
 
     def run(cfg: PipelineConfig) -> list[dict[int, float]]:
@@ -146,7 +147,7 @@ def test_after_a_long_coast_a_far_fix_is_another_vehicle_whatever_the_spread() -
         return [{v.id: v.speed_kmh for v in st.vehicles} for st in run_states(cal, _StaleCamera(cal), cfg, n)]
 
     back = _StaleCamera.SEEN + _StaleCamera.GAP
-    plain = run(PipelineConfig(switch_stale_s=0.0))
+    plain = run(PipelineConfig(switch_stale_s=0.0, reverse_course_s=0.0))
     (a_id,) = plain[_StaleCamera.SEEN - 1]
     assert all(set(s) == {a_id} for s in plain[back:])
     assert min(s[a_id] for s in plain[back:]) < 20.0  # (B drives at 72 km/h)

@@ -104,6 +104,42 @@ def test_turned_round_rule_checks_nothing_on_standing_or_young_tracks() -> None:
     assert len(set().union(*states)) == 1
 
 
+def going_lost_then_coming(t_lost: float) -> Route:
+    """Car A goes away at 20 m/s until ``t_lost``; its blob is gone for 0.4 s; then the one blob is car B,
+    3 m behind where A is due and 3.5 m across, coming at 20 m/s: within the switch test's 9 m."""
+    v, gap = 20.0, 0.4
+
+    def path(t: float) -> np.ndarray | None:
+        if t < t_lost:
+            return np.array([15.0 + v * t, 0.0])
+        if t < t_lost + gap:
+            return None
+        return np.array([15.0 + v * (t_lost + gap) - 3.0 - v * (t - t_lost - gap), 3.5])
+
+    return path
+
+
+# Far away the steps of the fixes are too noisy for the step test; here it is made blind instead.
+BLIND_STEPS = {"reverse_sigmas": 1e9}
+
+
+def test_a_track_that_kept_a_course_and_turns_round_with_the_kinematics_becomes_a_new_vehicle() -> None:
+    path = going_lost_then_coming(2.0)
+    k0 = int(2.4 * FPS)
+    plain = _run(PipelineConfig(reverse_course_s=0.0, **BLIND_STEPS), path, seconds=5.0)
+    (a_id,) = plain[k0 - 12]
+    # Without the rule A's id goes on with B to the end, its speed swinging down through 23 km/h.
+    assert all(set(s) <= {a_id} for s in plain[k0:]) and a_id in plain[-1]
+    assert min(plain[k][a_id][0] for k in range(k0, k0 + 40) if a_id in plain[k]) < 30.0
+    states = _run(PipelineConfig(**BLIND_STEPS), path, seconds=5.0)
+    assert set(states[k0 - 12]) == {a_id}
+    # With it A's id ends once its velocity runs against its course at 5 m/s (1.3 s after B came here),
+    # and B goes on as a new vehicle at its own speed.
+    (b_id,) = states[-1]
+    assert b_id != a_id and all(a_id not in s for s in states[k0 + 40 :])
+    assert np.median([s[b_id][0] for s in states if b_id in s]) == pytest.approx(72.0, abs=2.0)
+
+
 @pytest.mark.parametrize(
     ("field", "value", "message"),
     [
@@ -112,6 +148,8 @@ def test_turned_round_rule_checks_nothing_on_standing_or_young_tracks() -> None:
         ("reverse_min_fixes", 2, "reverse_min_fixes must be an integer >= 3"),
         ("reverse_min_speed_mps", 0.0, "reverse_min_speed_mps must be a number > 0"),
         ("reverse_sigmas", -1.0, "reverse_sigmas must be a number > 0"),
+        ("reverse_course_s", -1.0, "reverse_course_s must be a number of seconds >= 0"),
+        ("reverse_course_s", float("inf"), "reverse_course_s must be a number of seconds >= 0"),
     ],
 )
 def test_bad_turned_round_settings_are_refused(field: str, value: object, message: str) -> None:
