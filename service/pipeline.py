@@ -194,10 +194,10 @@ class VehicleRecord:
     # The fixes handed to the kinematics in the last `reverse_window_s`: (t, centre, noise).
     recent: list[tuple[float, np.ndarray, np.ndarray]] = field(default_factory=list)
     # The vehicle's course along the road (+1 / -1; 0: none yet), once its velocity held it
-    # (`reverse_course_s`), and the run of fixes towards one: its sign and since when.
+    # (`reverse_course_s`), and the run of its velocity towards one direction: its sign and since when.
     course: int = 0
-    heading: int = 0
-    heading_since: float = 0.0
+    run: int = 0
+    run_since: float = 0.0
 
 
 @dataclass
@@ -512,7 +512,7 @@ class CameraPipeline:
             measured[new] = measured.pop(old)
             rec = self.records[new] = self.records.pop(old)
             rec.dims, rec.size_rejects = [], 0  # the size it learnt was the other vehicle's
-            rec.course = rec.heading = 0  # ... and so was the course
+            rec.course = rec.run = 0  # ... and so was the course
             self.kinematics.forget([old])
             for t_h, xy_h, noise_h in held:  # the new vehicle's course starts with its held fixes
                 self._update_kinematics(np.array([new]), t_h, xy_h[None], [noise_h])
@@ -740,9 +740,9 @@ class CameraPipeline:
         sign = np.where(np.abs(vx) >= cfg.reverse_min_speed_mps, np.sign(vx), 0.0).astype(np.int64)
         for i, s in zip(ids.tolist(), sign.tolist(), strict=True):
             rec = self.records[i]
-            if s != rec.heading:
-                rec.heading, rec.heading_since = s, t
-            elif s and not rec.course and t - rec.heading_since >= cfg.reverse_course_s:
+            if s != rec.run:
+                rec.run, rec.run_since = s, t
+            elif s and not rec.course and t - rec.run_since >= cfg.reverse_course_s:
                 rec.course = s
 
     def _switched(
