@@ -32,7 +32,7 @@ Optionally (`refine=True`) each outline is redrawn at full resolution inside its
 with the model's background image (upsampled) and shadow-coloured pixels (darker than the background by a
 similar ratio in every channel) are dropped.  It helps on hard-edged renderings but on the synthetic world's
 compressed video it widens boxes (the soft edge passes the threshold: on the exact renders' lone cars of
-`steady_pole` 40-120 m away, their sides by 2-3 px), so it is off by default; see bench/detectors.py for both.
+`steady_pole` 40-120 m away, their sides by 1.3-2.8 px), so it is off by default; see bench/detectors.py for both.
 
 Warm-up: the first `warmup_s` seconds are collected and the background is seeded with their per-pixel
 median, or where vehicles covered a pixel most of the time (dense traffic; the far end of a lane, where
