@@ -685,19 +685,20 @@ class CameraPipeline:
         )
         last_step = (last[:, 2] - last[:, 1]) / (t - last[:, 0]) * np.sign(course)
         moving = (np.abs(course) >= cfg.reverse_min_speed_mps) & (last_step <= -cfg.reverse_min_speed_mps)
-        kept = np.array([self.records[i].course for i in ids]) if cfg.reverse_course_s > 0 else np.zeros(len(ids))
-        # Against the course it kept: turned round already (the kinematics followed the other vehicle).
+        # Against the course it kept (0 while it has none, or with `reverse_course_s` 0): turned round already,
+        # the kinematics having followed the other vehicle.
+        kept = np.array([self.records[i].course for i in ids])
         turned = kept * course <= -cfg.reverse_min_speed_mps
-        out: dict[int, list[tuple[float, np.ndarray, np.ndarray]]] = {
-            i: [f for f in self.records[i].recent if f[0] >= since]
-            for i, m in zip(ids, turned.tolist(), strict=True)
-            if m
-        }
+
+        def window(i: int) -> list[tuple[float, np.ndarray, np.ndarray]]:
+            return [f for f in self.records[i].recent if f[0] >= since]
+
+        out = {i: window(i) for i, m in zip(ids, turned.tolist(), strict=True) if m}
         moving &= ~turned
         windows = {
             i: w
             for i, m in zip(ids, moving.tolist(), strict=True)
-            if m and len(w := [f for f in self.records[i].recent if f[0] >= since]) + 1 >= cfg.reverse_min_fixes
+            if m and len(w := window(i)) + 1 >= cfg.reverse_min_fixes
         }
         if not windows:
             return out

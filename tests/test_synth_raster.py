@@ -86,10 +86,10 @@ def test_off_frame_and_empty_input_change_nothing() -> None:
 
 def test_inset_convex_moves_every_edge_in_either_winding() -> None:
     sq = np.array([[0.0, 0.0], [10.0, 0.0], [10.0, 10.0], [0.0, 10.0]])
-    np.testing.assert_allclose(inset_convex(sq, 1.0), [[1, 1], [9, 1], [9, 9], [1, 9]])
-    np.testing.assert_allclose(inset_convex(sq[::-1], 1.0), [[1, 9], [9, 9], [9, 1], [1, 1]])
+    np.testing.assert_allclose(inset_convex(sq[None], 1.0)[0], [[1, 1], [9, 1], [9, 9], [1, 9]])
+    np.testing.assert_allclose(inset_convex(sq[None, ::-1], 1.0)[0], [[1, 9], [9, 9], [9, 1], [1, 1]])
     tri = np.array([[0.0, 0.0], [12.0, 0.0], [0.0, 9.0]])
-    moved = inset_convex(tri, 0.5)
+    moved = inset_convex(tri[None], 0.5)[0]
     assert polygon_area(moved) < polygon_area(tri)
     # each moved edge is parallel to its original, 0.5 inside
     for i in range(3):
@@ -98,8 +98,8 @@ def test_inset_convex_moves_every_edge_in_either_winding() -> None:
         assert abs(float(n @ (moved[i] - a))) == pytest.approx(0.5, abs=1e-9)
     # a batch at once, and polygons too thin to move in stay as they are
     batch = inset_convex(np.stack([sq, sq * 0.1]), 1.0)
-    np.testing.assert_allclose(batch[0], inset_convex(sq, 1.0))
+    np.testing.assert_allclose(batch[0], inset_convex(sq[None], 1.0)[0])
     np.testing.assert_allclose(batch[1], sq * 0.1)
     np.testing.assert_allclose(
-        inset_convex(np.array([[0.0, 0.0], [1.0, 0.0], [2.0, 0.0]]), 0.1), [[0, 0], [1, 0], [2, 0]]
+        inset_convex(np.array([[[0.0, 0.0], [1.0, 0.0], [2.0, 0.0]]]), 0.1)[0], [[0, 0], [1, 0], [2, 0]]
     )

@@ -64,14 +64,12 @@ def _roi(polys: list[np.ndarray], w: int, h: int) -> tuple[int, int, int, int, i
 
 
 def inset_convex(polys: np.ndarray, d: float) -> np.ndarray:
-    """Convex polygons (B,k,2) (or one, (k,2)), either winding, with every edge moved ``d`` inwards (the
-    vertices where the moved neighbouring edges meet).  Polygons too thin for it, or degenerate, stay."""
+    """Convex polygons (B,k,2), either winding, with every edge moved ``d`` inwards (the vertices where the
+    moved neighbouring edges meet).  Polygons too thin for it, or degenerate, stay as they are."""
     p = np.asarray(polys, dtype=np.float64)
-    one = p.ndim == 2
-    p = p[None] if one else p
     k = p.shape[1]
     if k < 3:
-        return p[0] if one else p
+        return p
     nxt, prv = (np.arange(k) + 1) % k, (np.arange(k) - 1) % k
     e = p[:, nxt] - p  # edge i: vertex i -> i+1
     ln = np.hypot(e[..., 0], e[..., 1])
@@ -85,8 +83,7 @@ def inset_convex(polys: np.ndarray, d: float) -> np.ndarray:
         kept = np.einsum("bij,bij->bi", out[:, nxt] - out, e)
     # Degenerate (a zero edge, parallel neighbours) or thinner than 2d (a moved edge turns round).
     ok = (area2 != 0) & np.all(ln > 0, axis=1) & np.all(np.abs(det) > 1e-9, axis=1) & np.all(kept > 0, axis=1)
-    out = np.where(ok[:, None, None], out, p)
-    return out[0] if one else out
+    return np.where(ok[:, None, None], out, p)
 
 
 def _supersampled(polys: list[np.ndarray], x0: int, y0: int, ss: int) -> list[np.ndarray]:
@@ -274,7 +271,7 @@ class FrameRenderer:
         p = self._poly_px(c + (fp - c) * np.array([1.06, 1.06, 0.0]))
         if p is not None:
             polys.append((p, 140 if not self.night else 102))
-        if polys:
+        if polys:  # the contact shadow (darker) last, replacing the cast one where they overlap
             darken_polygons(img, [q for q, _ in polys], [k for _, k in polys])
 
     def _shade(self, colour: np.ndarray, normal: np.ndarray, haze: float) -> tuple[float, float, float]:
