@@ -5,10 +5,11 @@ silhouettes touch (a queue, a follower closing in, the moment of a crash).  With
 tracker gives the blob to one track and lets the others coast and die, and the surviving
 track's box jumps to the union.  But the tracks know what is inside: each vehicle's last 3D
 box, moved to its predicted road position, predicts its image box.  The blob's box is the union
-of its members' boxes, so each of its sides is the side of one member, the one whose predicted
-side is outermost (`side_owners`, which refuses sides that two members reach alike).  Each
-member's 3D box is then moved on the road until the sides it owns match (`shift_fit`): a fix
-with a covariance that says which direction those sides measure.  The parts given to the
+of its members' boxes, so each of its sides is the side of one member: the one likeliest to
+make it, given where each member's side is predicted and how sure that prediction is
+(`side_owners`, which refuses sides that two members could make alike).  Each member's 3D box is
+then moved on the road until the sides it owns match, while its other sides stay inside the blob
+(`shift_fit`): a fix with a covariance that says which direction those sides measure.  The parts given to the
 tracker are the images of the fitted boxes, so every vehicle keeps its track, its size and a
 measured position through the merge.
 
@@ -20,9 +21,11 @@ Image extents are ``(x1, y1, x2, y2)``.
 
 from __future__ import annotations
 
+from collections.abc import Callable
 from dataclasses import dataclass
 
 import numpy as np
+from scipy.special import log_ndtr
 
 from service.calibration import Calibration
 from service.geometry import road_to_image
@@ -32,7 +35,10 @@ __all__ = [
     "MergeSplit",
     "box_extents",
     "clipped_extents",
+    "extent_jacobian",
+    "predicted_side_std",
     "shift_fit",
+    "side_gaps",
     "side_owners",
     "side_tolerance",
     "split_merged",
@@ -50,12 +56,14 @@ class MergeConfig:
     # member's size (or `side_tol_px`, whichever is larger) of it.
     side_tol: float = 0.35
     side_tol_px: float = 3.0
-    # ... and only when the next member's side is at least this fraction of the owner's size (or
-    # `side_margin_px`) further inside: where two members reach about as far,
-    # either could make the blob's side, and giving it to the wrong one drags that one along
-    # (a stopped car "moving" with the car that passes it).
-    side_margin: float = 0.2
-    side_margin_px: float = 4.0
+    # ... and only when it is this likely to be the one making it, given where the members' sides
+    # are predicted and how sure those predictions are (`side_owners`): where two members reach
+    # about as far, either could make the blob's side, and giving it to the wrong one drags that
+    # one along (a stopped car "moving" with the car that passes it).
+    owner_share: float = 0.9
+    # A predicted side is as sure as the vehicle's predicted road position makes it, and no surer than
+    # this fraction of the vehicle's image size (its 3D box's size is itself a measurement).
+    side_size_std: float = 0.05
     # Members whose predicted boxes overlap more than this are not told apart.
     max_mutual_iou: float = 0.6
     # A member's fit farther from its prediction than this (squared Mahalanobis, 2 dof; 99 %) is refused.
@@ -66,8 +74,10 @@ class MergeConfig:
             raise ValueError(f"MergeConfig: min_cover must be in (0, 1], got {self.min_cover}")
         if not 0.0 <= self.side_tol <= 1.0 or self.side_tol_px < 0:
             raise ValueError("MergeConfig: side_tol must be in [0, 1] and side_tol_px >= 0")
-        if not 0.0 <= self.side_margin <= 1.0 or self.side_margin_px < 0:
-            raise ValueError("MergeConfig: side_margin must be in [0, 1] and side_margin_px >= 0")
+        if not 0.5 <= self.owner_share < 1.0:
+            raise ValueError(f"MergeConfig: owner_share must be in [0.5, 1), got {self.owner_share}")
+        if not 0.0 <= self.side_size_std <= 1.0:
+            raise ValueError(f"MergeConfig: side_size_std must be in [0, 1], got {self.side_size_std}")
         if not self.gate_chi2 > 0:
             raise ValueError(f"MergeConfig: gate_chi2 must be > 0, got {self.gate_chi2}")
         if not 0.0 < self.max_mutual_iou <= 1.0:
@@ -83,27 +93,41 @@ class MergeSplit:
     owned: np.ndarray  # (K,4) bool, which of the blob's sides are the member's
 
 
-def side_owners(outer: np.ndarray, inner: np.ndarray, tol: np.ndarray, margin: np.ndarray | float = 0.0) -> np.ndarray:
+def side_gaps(outer: np.ndarray, inner: np.ndarray) -> np.ndarray:
+    """(K,4) pixels: how far inside each side of ``outer`` (4,) each ``inner`` extent's (K,4) side lies."""
+    outer = np.asarray(outer, dtype=float)
+    inner = np.asarray(inner, dtype=float).reshape(-1, 4)
+    return np.concatenate([inner[:, :2] - outer[None, :2], outer[None, 2:] - inner[:, 2:]], axis=1)
+
+
+def side_owners(
+    outer: np.ndarray, inner: np.ndarray, tol: np.ndarray, std: np.ndarray | float = 1.0, min_share: float = 0.9
+) -> np.ndarray:
     """For each side of ``outer`` (4,), the index of the ``inner`` extent (K,4) that makes it, or -1.
 
-    The owner of a low side is the member reaching lowest, of a high side the one reaching
-    highest; it owns the side only when it reaches within ``tol`` (K,4) of it (otherwise
-    something else, unknown, makes that side of the blob) and every other member stays at
-    least ``margin`` (K,4, the owner's) further inside (otherwise it is not clear whose it is).
+    The blob's low side is the lowest of its members' low sides, its high side the highest.  With
+    each member's side predicted at ``inner`` to within ``std`` (K,4, pixels), the likelihood that
+    member j makes a side is the density of j's side at the blob's times the chance that every
+    other member's side lies inside it.  The likeliest member owns the side when its share of the
+    likelihood is at least ``min_share`` (otherwise it is not clear whose it is) and it reaches
+    within ``tol`` (K,4) of it (otherwise something else, unknown, makes that side).
     """
     outer = np.asarray(outer, dtype=float)
     inner = np.asarray(inner, dtype=float).reshape(-1, 4)
     k = inner.shape[0]
     if k == 0:
         return np.full(4, -1)
-    gap = np.concatenate([inner[:, :2] - outer[None, :2], outer[None, 2:] - inner[:, 2:]], axis=1)  # (K,4)
-    owner = np.argmin(gap, axis=0)
+    gap = side_gaps(outer, inner)
+    sd = np.broadcast_to(np.asarray(std, dtype=float), (k, 4))
+    z = gap / sd
+    inside = log_ndtr(z)  # log P(member's side within the blob's)
+    log_l = -0.5 * z**2 - np.log(sd) + inside.sum(axis=0, keepdims=True) - inside
+    owner = np.argmax(log_l, axis=0)
     sides = np.arange(4)
-    best = gap[owner, sides]
-    ok = best <= np.broadcast_to(np.asarray(tol, dtype=float), (k, 4))[owner, sides]
-    if k > 1:
-        second = np.partition(gap, 1, axis=0)[1]
-        ok &= second - best >= np.broadcast_to(np.asarray(margin, dtype=float), (k, 4))[owner, sides]
+    share = 1.0 / np.exp(log_l - log_l[owner, sides]).sum(axis=0)
+    ok = (share >= min_share) & (
+        gap[owner, sides] <= np.broadcast_to(np.asarray(tol, dtype=float), (k, 4))[owner, sides]
+    )
     return np.where(ok, owner, -1)
 
 
@@ -125,18 +149,31 @@ def _intersection(a: np.ndarray, b: np.ndarray) -> np.ndarray:
     return np.prod(np.clip(hi - lo, 0, None), axis=2)
 
 
-def split_merged(det_boxes: np.ndarray, pred_boxes: np.ndarray, config: MergeConfig | None = None) -> list[MergeSplit]:
+def split_merged(
+    det_boxes: np.ndarray,
+    pred_boxes: np.ndarray,
+    config: MergeConfig | None = None,
+    pred_std: np.ndarray | float = 1.0,
+    open_sides: np.ndarray | None = None,
+) -> list[MergeSplit]:
     """The detections (N,4) that hold two or more predicted track boxes (M,4), told apart.
 
     A track belongs to the detection covering most of its predicted box (at least
-    ``min_cover``).  A detection is split when at least two of its tracks own one of its sides;
-    members owning none (hidden behind the others) get no box of their own.
+    ``min_cover``).  A detection is split when at least two of its tracks own one of its sides
+    (`side_owners`; ``pred_std`` (M,4) says in pixels how sure each predicted side is from where the
+    vehicle is predicted on the road, to which the box's own size uncertainty is added); members
+    owning none (hidden behind the others) get no box of their own.  A detection with a side the
+    frame's edge made (``open_sides``, (N,4)) is not split: how far its members go on beyond the frame
+    is unknown, so its sides say too little of them.
     """
     cfg = config or MergeConfig()
     det = np.asarray(det_boxes, dtype=float).reshape(-1, 4)
     pred = np.asarray(pred_boxes, dtype=float).reshape(-1, 4)
     if det.shape[0] == 0 or pred.shape[0] < 2:
         return []
+    std = np.hypot(
+        np.broadcast_to(np.asarray(pred_std, dtype=float), pred.shape), side_tolerance(pred, cfg.side_size_std, 0.0)
+    )
     with np.errstate(invalid="ignore", divide="ignore"):
         cover = _intersection(pred, det) / _area(pred)[:, None]  # (M,N)
     cover = np.nan_to_num(cover)
@@ -145,7 +182,7 @@ def split_merged(det_boxes: np.ndarray, pred_boxes: np.ndarray, config: MergeCon
     out: list[MergeSplit] = []
     for d in np.unique(best[inside]).tolist():
         members = np.flatnonzero(inside & (best == d))
-        if members.size < 2:
+        if members.size < 2 or (open_sides is not None and open_sides[d].any()):
             continue
         pm = pred[members]
         inter = _intersection(pm, pm)
@@ -156,10 +193,7 @@ def split_merged(det_boxes: np.ndarray, pred_boxes: np.ndarray, config: MergeCon
         if np.nan_to_num(iou).max() > cfg.max_mutual_iou:
             continue
         owner = side_owners(
-            det[d],
-            pm,
-            side_tolerance(pm, cfg.side_tol, cfg.side_tol_px),
-            side_tolerance(pm, cfg.side_margin, cfg.side_margin_px),
+            det[d], pm, side_tolerance(pm, cfg.side_tol, cfg.side_tol_px), std[members], cfg.owner_share
         )
         holders = np.unique(owner[owner >= 0])
         if holders.size < 2:
@@ -215,6 +249,21 @@ def clipped_extents(
     return out
 
 
+def extent_jacobian(
+    extents: Callable[[np.ndarray], np.ndarray], centres: np.ndarray, step: float = 0.05
+) -> tuple[np.ndarray, np.ndarray]:
+    """The image extents (K,4) ``extents(centres)`` of boxes at road centres (K,2), and (K,4,2)
+    pixels per metre how each side moves with the centre (finite differences of ``step`` m)."""
+    base = extents(centres)
+    return base, np.stack([(extents(centres + step * e) - base) / step for e in np.eye(2)], axis=2)
+
+
+def predicted_side_std(jac: np.ndarray, cov: np.ndarray, noise_px: float) -> np.ndarray:
+    """(K,4) pixels: how sure each image side of boxes moving with ``jac`` (K,4,2, `extent_jacobian`)
+    is, from their road centres' covariances (K,2,2) and a side's own noise ``noise_px``."""
+    return np.sqrt(np.einsum("ksa,kab,ksb->ks", jac, cov, jac) + noise_px**2)
+
+
 def shift_fit(
     cal: Calibration,
     rel_corners: np.ndarray,
@@ -225,6 +274,7 @@ def shift_fit(
     prior_std_m: float = 100.0,
     iterations: int = 2,
     frame_size: tuple[int, int] | None = None,
+    bounded: np.ndarray | None = None,
 ) -> tuple[np.ndarray, np.ndarray]:
     """Road centres (K,2) and their covariances (K,2,2) that put each vehicle's known 3D box where
     the image sides it owns are seen.
@@ -235,13 +285,21 @@ def shift_fit(
     measures one direction only: the covariance is then long (``prior_std_m``) across it, which
     a Kalman update reads as no information there.  With ``frame_size`` the projected boxes are
     clipped to the frame first (`clipped_extents`): a vehicle the frame's edge cuts.
+
+    ``bounded`` (K,4) marks sides that the observed side bounds without being the vehicle's: a
+    member of a blob lies inside the blob, so a side of its box that would stick out of the blob's
+    by more than the side noise is held to the blob's.  This is what measures two vehicles that
+    reach a side alike (two wrecks of one lane, one behind the other): neither owns that side, yet
+    neither can be beyond it, and without the bound both drift across the road together until
+    their boxes leave the blob.
     """
     rel = np.asarray(rel_corners, dtype=float).reshape(-1, 8, 3)
     c = np.asarray(centres, dtype=float).reshape(-1, 2).copy()
     obs = np.asarray(observed, dtype=float).reshape(-1, 4)
-    w = np.asarray(owned, dtype=float).reshape(-1, 4) / side_std_px**2
+    own = np.asarray(owned, dtype=bool).reshape(-1, 4)
+    bound = np.zeros_like(own) if bounded is None else np.asarray(bounded, dtype=bool).reshape(-1, 4) & ~own
+    outward = np.array([1.0, 1.0, -1.0, -1.0])  # (observed - side) > 0: the box reaches beyond the observed side
     k = c.shape[0]
-    step = 0.05  # metres: finite differences of the projected sides
     prior = np.eye(2) / prior_std_m**2
     info = np.broadcast_to(prior, (k, 2, 2))
 
@@ -251,8 +309,8 @@ def shift_fit(
         return clipped_extents(cal, rel, centre, frame_size)
 
     for _ in range(iterations):
-        base = extents(c)
-        jac = np.stack([(extents(c + step * e) - base) / step for e in np.eye(2)], axis=2)  # (K,4,2) px per m
+        base, jac = extent_jacobian(extents, c)
+        w = (own | (bound & ((obs - base) * outward > side_std_px))) / side_std_px**2
         r = np.where(w > 0, obs - base, 0.0)
         info = np.einsum("ksa,ks,ksb->kab", jac, w, jac) + prior
         grad = np.einsum("ksa,ks,ks->ka", jac, w, r)

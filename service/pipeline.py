@@ -20,7 +20,15 @@ from service.detect.filters import FilterConfig, border_sides, boxes_of, filter_
 from service.events import EventEngine
 from service.geometry import image_to_road, road_to_image
 from service.kinematics import KinematicsConfig, RoadKinematics, road_noise_std
-from service.merge_split import MergeConfig, box_extents, shift_fit, side_tolerance, split_merged
+from service.merge_split import (
+    MergeConfig,
+    box_extents,
+    extent_jacobian,
+    predicted_side_std,
+    shift_fit,
+    side_tolerance,
+    split_merged,
+)
 from service.safety import VehicleBatch, batch_from_state
 from service.schemas import Alert, FrameState, VehicleState
 from service.tracking import Tracker, TrackerConfig
@@ -295,14 +303,17 @@ class CameraPipeline:
             return dets, fully_visible, {}
         centres, pcov = self._predicted_now(np.asarray(ids, dtype=np.int64), t)
         rel = self._known_shapes(ids)
-        splits = split_merged(boxes_of(dets), box_extents(self.cal, rel, centres), cfg.merge)
+        pred, jac = extent_jacobian(lambda c: box_extents(self.cal, rel, c), centres)
+        std = predicted_side_std(jac, pcov, 2.0 * cfg.measurement_px)
+        cut = border_sides(boxes_of(dets), self._frame_size, (cfg.filters or FilterConfig()).border_margin)
+        splits = split_merged(boxes_of(dets), pred, cfg.merge, std, cut)
         if not splits:
             return dets, fully_visible, {}
         fits = {}
         for s in splits:
             m = s.members
             blob = np.broadcast_to(np.asarray(dets[s.det].box, dtype=float), (len(m), 4))
-            xy, cov = shift_fit(self.cal, rel[m], centres[m], blob, s.owned, 2.0 * cfg.measurement_px)
+            xy, cov = shift_fit(self.cal, rel[m], centres[m], blob, s.owned, 2.0 * cfg.measurement_px, bounded=~s.owned)
             boxes = box_extents(self.cal, rel[m], xy)
             ok = self._fit_agrees(xy, cov, centres[m], pcov[m], boxes)
             if ok.sum() >= 2:

@@ -50,7 +50,7 @@ def test_tracks_go_to_the_blob_covering_them_most() -> None:
 def test_side_owners_refuse_a_side_nobody_reaches() -> None:
     # Something unknown (a third vehicle, a shadow) makes the blob's right side.
     outer = np.array([0.0, 0.0, 200.0, 20.0])
-    inner = np.array([[0.0, 0.0, 45.0, 18.0], [50.0, 1.0, 95.0, 20.0]])
+    inner = np.array([[0.0, 0.0, 45.0, 16.0], [50.0, 4.0, 95.0, 20.0]])
     owner = side_owners(outer, inner, side_tolerance(inner, 0.35, 3.0))
     assert owner.tolist() == [0, 0, -1, 1]
 
@@ -59,17 +59,45 @@ def test_a_side_two_members_reach_alike_is_nobodys() -> None:
     # A car passing a stopped one: both reach the blob's right side about as far.  Giving it to
     # the stopped car would drag that car along with the passing one.
     outer = np.array([0.0, 0.0, 200.0, 100.0])
-    inner = np.array([[0.0, 0.0, 190.0, 60.0], [60.0, 40.0, 198.0, 100.0]])
+    inner = np.array([[0.0, 0.0, 196.0, 60.0], [60.0, 40.0, 198.0, 100.0]])
     tol = side_tolerance(inner, 0.35, 3.0)
-    assert side_owners(outer, inner, tol)[2] == 1
-    assert side_owners(outer, inner, tol, side_tolerance(inner, 0.2, 4.0))[2] == -1
+    assert side_owners(outer, inner, tol, std=1.0)[2] == 1
+    assert side_owners(outer, inner, tol, std=4.0)[2] == -1
+
+
+def test_a_vague_prediction_yields_the_side_to_a_sure_one() -> None:
+    # The stopped car (sure, 1 px) is predicted 2 px inside the blob's right side; the passing car
+    # (vague, 8 px, as a car whose speed is uncertain) 5 px inside.  Either could make the side as
+    # likely as the other, so it is nobody's; were the passing car's prediction as sure, its 5 px
+    # miss would rule it out and the side would be the stopped car's.
+    outer = np.array([0.0, 0.0, 200.0, 100.0])
+    inner = np.array([[0.0, 0.0, 198.0, 60.0], [60.0, 40.0, 195.0, 100.0]])
+    tol = side_tolerance(inner, 0.35, 3.0)
+    std = np.array([[1.0] * 4, [8.0] * 4])
+    assert side_owners(outer, inner, tol, std)[2] == -1
+    std_sure = np.array([[1.0] * 4, [1.0] * 4])
+    assert side_owners(outer, inner, tol, std_sure)[2] == 0
+
+
+def test_the_owner_of_a_contested_side_is_the_likeliest() -> None:
+    # Two wrecks in one blob, the far one's track predicted too low: its top is 14 px inside the blob's,
+    # the near one's 23 px.  A fixed margin in pixels refused the side; the near wreck's prediction is
+    # sure (its own bottom makes the blob's), so the far one's 14 px miss is far likelier than the near
+    # one's 23 px, and the far wreck owns the top.
+    outer = np.array([889.0, 242.0, 1103.0, 387.0])
+    inner = np.array([[888.0, 256.0, 1022.0, 360.0], [948.0, 265.0, 1105.0, 387.0]])
+    tol = side_tolerance(inner, 0.35, 3.0)
+    std = np.array([[3.0, 8.0, 3.0, 8.0], [2.5, 2.5, 2.5, 2.5]])
+    assert side_owners(outer, inner, tol, std).tolist() == [0, 0, 1, 1]
 
 
 def test_bad_config() -> None:
     with pytest.raises(ValueError, match="min_cover"):
         MergeConfig(min_cover=0.0)
-    with pytest.raises(ValueError, match="side_margin"):
-        MergeConfig(side_margin=1.5)
+    with pytest.raises(ValueError, match="owner_share"):
+        MergeConfig(owner_share=0.4)
+    with pytest.raises(ValueError, match="side_size_std"):
+        MergeConfig(side_size_std=-0.1)
 
 
 # --- in the pipeline -------------------------------------------------------------------------
@@ -114,6 +142,24 @@ class _QueueCamera:
                 Detection(box=np.concatenate([pts.min(axis=0), pts.max(axis=0)]), score=0.9, cls="car", contour=hull)
             )
         return out
+
+
+def _braking(t: np.ndarray | float, x0: float, v0: float, t_brake: float, decel: float) -> np.ndarray:
+    """Position at ``t`` of a car from ``x0`` at ``v0`` m/s that brakes at ``decel`` m/s² from ``t_brake`` to a stop."""
+    dt = np.clip(np.asarray(t, dtype=float) - t_brake, 0.0, v0 / decel)
+    return x0 + v0 * np.minimum(t, t_brake) + v0 * dt - 0.5 * decel * dt**2
+
+
+class _WreckCamera(_QueueCamera):
+    """A leader brakes hard in its lane; the follower, faster and braking later, runs into it, and
+    both stand there touching: two wrecks of one lane in one blob for the last 5 s, each reaching
+    the blob's left and right sides alike (the same width, straight ahead)."""
+
+    @staticmethod
+    def positions(t: float) -> np.ndarray:
+        lead = _braking(t, 20.0, 12.0, 2.5, 5.0)
+        follower = np.minimum(_braking(t, 0.0, 16.0, 3.0, 6.0), lead - 4.7)
+        return np.array([[lead, 0.0], [follower, 0.0]])
 
 
 def _run_queue(enabled: bool) -> tuple[list[dict[int, tuple[float, float, float]]], list[np.ndarray], list[bool]]:
@@ -162,6 +208,55 @@ def test_without_splitting_the_merge_loses_a_track() -> None:
     before = set(states[first - 1])
     assert len(before) == 2
     assert not all(set(s) == before for s in states[first:])
+
+
+def test_two_wrecks_of_one_lane_keep_their_tracks_standing_where_they_stopped() -> None:
+    from service.pipeline import CameraPipeline
+    from service.synth.camera import SynthCamera
+
+    cal = SynthCamera(width=1280, height=720, height_m=12.0, pitch_deg=16.0, yaw_deg=-6.0, fov_deg=45.0).calibration()
+    cam = _WreckCamera(cal)
+    pipe = CameraPipeline(cal, cam)
+    frame = np.zeros((720, 1280, 3), np.uint8)
+    states, alerts = [], []
+    for k in range(10 * 25):
+        res = pipe.process(frame, k / 25, k)
+        states.append({v.id: (v.x_m, v.y_m, v.speed_kmh) for v in res.state.vehicles})
+        alerts += [(a.type, k) for a in res.alerts]
+    assert len(cam.detect(frame, 4.0)) == 1 and len(cam.detect(frame, 1.0)) == 2
+    assert any(a == "crash_detected" for a, _ in alerts)
+    lead, follower = sorted(states[50], key=lambda i: -states[50][i][0])
+    # Standing for the last 5 s (from 4.9 s on), both are reported every frame under their ids ...
+    last = states[5 * 25 :]
+    assert all(set(s) == {lead, follower} for s in last)
+    # ... at rest where they stand: neither drifts across the road with the other (no side of
+    # the blob is either's alone, but neither box may leave it).
+    true = _WreckCamera.positions(9.96)
+    for s in last:
+        assert np.hypot(s[lead][0] - true[0, 0], s[lead][1]) < 0.4
+        assert np.hypot(s[follower][0] - true[1, 0], s[follower][1]) < 0.4
+    # Still, once the filter has settled from the stop (a second).
+    assert all(s[lead][2] < 2.0 and s[follower][2] < 2.0 for s in states[6 * 25 :])
+
+
+def test_shift_fit_holds_a_bounded_side_inside_the_blob() -> None:
+    from service.merge_split import box_extents, shift_fit
+    from service.synth.camera import SynthCamera
+
+    cal = SynthCamera(width=1280, height=720, height_m=8.0, pitch_deg=20.0, yaw_deg=-8.0, fov_deg=60.0).calibration()
+    rel = np.array(np.meshgrid([-2.25, 2.25], [-0.9, 0.9], [0.0, 1.5], indexing="ij")).reshape(3, -1).T[None]
+    true = np.array([[30.0, 1.0]])
+    seen = box_extents(cal, rel, true)
+    owned = np.array([[False, False, False, True]])  # the bottom only: the across-road position is free
+    for off in (-0.6, 0.6):  # predicted beyond the blob's left side, then beyond its right
+        guess = true + [[0.0, off]]
+        free, _ = shift_fit(cal, rel, guess, seen, owned, side_std_px=2.0)
+        held, _ = shift_fit(cal, rel, guess, seen, owned, side_std_px=2.0, bounded=~owned)
+        assert abs(free[0, 1] - guess[0, 1]) < 0.05  # unbounded, nothing moves it across
+        assert abs(held[0, 1] - true[0, 1]) < 0.1  # bounded, it is held at the blob's side
+    # A box inside the blob on its unowned sides is left where it is.
+    inside = shift_fit(cal, rel, true, seen + [[-20.0, -20.0, 20.0, 0.0]], owned, 2.0, bounded=~owned)[0]
+    np.testing.assert_allclose(inside, true, atol=0.02)
 
 
 def test_shift_fit_puts_the_box_where_its_owned_sides_are_seen() -> None:
