@@ -71,7 +71,7 @@ SUITE: tuple[SuiteEntry, ...] = (
 # The held-out suite: the same six scene types on cameras and seeds that no development decision has
 # seen (crashcast's defaults were chosen on SUITE).  Its figures say how the method carries over to
 # cameras it was not tuned on; run it rarely and never tune against it, or it stops saying that.
-# This is the sixth one (2026-12-18).  The first (seeds 101-112, on an overpass 6 degrees off the road's
+# This is the eighth one (2026-12-18).  The first (seeds 101-112, on an overpass 6 degrees off the road's
 # axis, a 5.5 m pole, an 18 m tower with a 38 degree lens and an oblique 11 m mast) was used to choose the
 # motion detector's `inset_px`; the second (seeds 201-212, on a 12.5 m gantry at -20 degrees, an 8 m pole at
 # 28 degrees with a 76 degree lens, a 10.5 m bridge looking back and a 16.5 m mast at -38 degrees) showed
@@ -84,13 +84,19 @@ SUITE: tuple[SuiteEntry, ...] = (
 # side-by-side merge (README); the fifth (seeds 501-512, on a 13 m overpass at -11 degrees with a 52 degree
 # lens, a 5.8 m pole at 24 degrees with a 72 degree lens, a 9.5 m bridge looking back with a 56 degree lens
 # and a 17 m tower at 8 degrees with a 44 degree lens) was looked at for its false crash warning behind a
-# breakdown and for a rear-end crash warned of but not detected.  None of them holds anything out any more;
+# breakdown and for a rear-end crash warned of but not detected; the sixth (seeds 601-612, on an 11 m
+# gantry at -26 degrees with a 58 degree lens, a 7.8 m pole at 32 degrees with a 66 degree lens, an 11.5 m
+# bridge looking back with a 42 degree lens and a 14.5 m mast at -18 degrees with a 54 degree lens) was
+# looked at for what the merged-blob side owners changed on it; the seventh (seeds 701-712, on a 9.5 m
+# overpass at 17 degrees with a 62 degree lens, a 10 m pole at -35 degrees, a 10.8 m bridge looking back with
+# a 50 degree lens and a 16 m tower at 6 degrees with a 46 degree lens) measured the side owners and was then
+# looked at for the id switches they added.  None of them holds anything out any more;
 # their seeds are retired.
 HOLDOUT_CAMERAS: dict[str, dict] = {
-    "gantry_mid_right": {"height_m": 11.0, "pitch_deg": 16.0, "yaw_deg": -26.0, "roll_deg": 0.8, "fov_deg": 58.0},
-    "pole_mid_left": {"height_m": 7.8, "pitch_deg": 11.0, "yaw_deg": 32.0, "roll_deg": -1.5, "fov_deg": 66.0},
-    "bridge_back_narrow": {"height_m": 11.5, "pitch_deg": 20.0, "yaw_deg": 172.0, "roll_deg": 0.6, "fov_deg": 42.0},
-    "mast_oblique_high": {"height_m": 14.5, "pitch_deg": 21.0, "yaw_deg": -18.0, "roll_deg": -1.0, "fov_deg": 54.0},
+    "gantry_high_left": {"height_m": 13.5, "pitch_deg": 19.0, "yaw_deg": 21.0, "roll_deg": -1.1, "fov_deg": 56.0},
+    "pole_wide_right": {"height_m": 6.2, "pitch_deg": 9.0, "yaw_deg": -28.0, "roll_deg": 1.8, "fov_deg": 74.0},
+    "bridge_back_wide": {"height_m": 9.8, "pitch_deg": 15.0, "yaw_deg": 158.0, "roll_deg": 0.9, "fov_deg": 60.0},
+    "mast_mid_left": {"height_m": 12.8, "pitch_deg": 22.0, "yaw_deg": 28.0, "roll_deg": -0.6, "fov_deg": 50.0},
 }
 RETIRED_HOLDOUT_SEEDS: tuple[int, ...] = (
     *range(101, 113),
@@ -98,27 +104,25 @@ RETIRED_HOLDOUT_SEEDS: tuple[int, ...] = (
     *range(301, 313),
     *range(401, 413),
     *range(501, 513),
+    *range(601, 613),
+    *range(701, 713),
 )
 
 _ALL_CAMERAS = {**CAMERAS, **HOLDOUT_CAMERAS}
 
 HOLDOUT: tuple[SuiteEntry, ...] = (
-    SuiteEntry("steady_gantrymid", "steady", "gantry_mid_right", 601, 20.0),
-    SuiteEntry("steady_polemid", "steady", "pole_mid_left", 602, 20.0),
-    SuiteEntry("following_mastslant", "following", "mast_oblique_high", 603, 20.0),
-    SuiteEntry("rear_end_gantrymid_going", "rear_end", "gantry_mid_right", 604, 20.0),
-    SuiteEntry("rear_end_polemid_coming", "rear_end", "pole_mid_left", 605, 20.0, (("event_heading", "coming"),)),
-    SuiteEntry("rear_end_bridgenarrow_going", "rear_end", "bridge_back_narrow", 606, 20.0),
-    SuiteEntry(
-        "sideswipe_mastslant_coming", "sideswipe", "mast_oblique_high", 607, 20.0, (("event_heading", "coming"),)
-    ),
-    SuiteEntry("sideswipe_polemid_going", "sideswipe", "pole_mid_left", 608, 20.0, (("event_heading", "going"),)),
-    SuiteEntry(
-        "stopped_bridgenarrow_coming", "stopped", "bridge_back_narrow", 609, 25.0, (("event_heading", "coming"),)
-    ),
-    SuiteEntry("stopped_gantrymid_going", "stopped", "gantry_mid_right", 610, 25.0),
-    SuiteEntry("lowlight_polemid", "lowlight", "pole_mid_left", 611, 20.0),
-    SuiteEntry("lowlight_bridgenarrow", "lowlight", "bridge_back_narrow", 612, 15.0),
+    SuiteEntry("steady_gantrytall", "steady", "gantry_high_left", 801, 20.0),
+    SuiteEntry("steady_polewide", "steady", "pole_wide_right", 802, 20.0),
+    SuiteEntry("following_mastmid", "following", "mast_mid_left", 803, 20.0),
+    SuiteEntry("rear_end_gantrytall_going", "rear_end", "gantry_high_left", 804, 20.0),
+    SuiteEntry("rear_end_polewide_coming", "rear_end", "pole_wide_right", 805, 20.0, (("event_heading", "coming"),)),
+    SuiteEntry("rear_end_bridgeback_going", "rear_end", "bridge_back_wide", 806, 20.0),
+    SuiteEntry("sideswipe_mastmid_coming", "sideswipe", "mast_mid_left", 807, 20.0, (("event_heading", "coming"),)),
+    SuiteEntry("sideswipe_polewide_going", "sideswipe", "pole_wide_right", 808, 20.0, (("event_heading", "going"),)),
+    SuiteEntry("stopped_bridgeback_coming", "stopped", "bridge_back_wide", 809, 25.0, (("event_heading", "coming"),)),
+    SuiteEntry("stopped_gantrytall_going", "stopped", "gantry_high_left", 810, 25.0),
+    SuiteEntry("lowlight_polewide", "lowlight", "pole_wide_right", 811, 20.0),
+    SuiteEntry("lowlight_bridgeback", "lowlight", "bridge_back_wide", 812, 15.0),
 )
 
 
