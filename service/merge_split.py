@@ -163,8 +163,8 @@ def split_merged(
     (`side_owners`; ``pred_std`` (M,4) says in pixels how sure each predicted side is from where the
     vehicle is predicted on the road, to which the box's own size uncertainty is added); members
     owning none (hidden behind the others) get no box of their own.  A detection with a side the
-    frame's edge made (``open_sides``, (N,4)) is not split: how far its members go on beyond the frame
-    is unknown, so its sides say too little of them.
+    frame's edge made (``open_sides``, (N,4)) is not told apart (returned with no side owned): how far
+    its members go on beyond the frame is unknown, so its sides say too little of them.
     """
     cfg = config or MergeConfig()
     det = np.asarray(det_boxes, dtype=float).reshape(-1, 4)
@@ -182,7 +182,10 @@ def split_merged(
     out: list[MergeSplit] = []
     for d in np.unique(best[inside]).tolist():
         members = np.flatnonzero(inside & (best == d))
-        if members.size < 2 or (open_sides is not None and open_sides[d].any()):
+        if members.size < 2:
+            continue
+        if open_sides is not None and open_sides[d].any():
+            out.append(MergeSplit(det=d, members=members, owned=np.zeros((members.size, 4), dtype=bool)))
             continue
         pm = pred[members]
         inter = _intersection(pm, pm)

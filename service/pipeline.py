@@ -286,8 +286,9 @@ class CameraPipeline:
 
         Each known vehicle's last 3D box, moved to its predicted road position, gives its
         predicted image box.  A blob that holds several is cut: every member's box is moved on
-        the road until the blob sides it owns match (`shift_fit`), and the parts are the
-        images of those boxes, so their sizes stay the vehicles' own.  Returns the detections
+        the road until the blob sides it owns match, its other sides held inside the blob
+        (`shift_fit`), and the parts are the images of those boxes, so their sizes stay the
+        vehicles' own; a blob the frame's edge cuts is left whole.  Returns the detections
         and, per part (by index), the fix `_measure_parts` hands on if the tracker agrees (None
         for a merged blob left whole: measured by no one).
         """
@@ -305,12 +306,15 @@ class CameraPipeline:
         rel = self._known_shapes(ids)
         pred, jac = extent_jacobian(lambda c: box_extents(self.cal, rel, c), centres)
         std = predicted_side_std(jac, pcov, 2.0 * cfg.measurement_px)
-        cut = border_sides(boxes_of(dets), self._frame_size, (cfg.filters or FilterConfig()).border_margin)
-        splits = split_merged(boxes_of(dets), pred, cfg.merge, std, cut)
+        det_boxes = boxes_of(dets)
+        cut = border_sides(det_boxes, self._frame_size, (cfg.filters or FilterConfig()).border_margin)
+        splits = split_merged(det_boxes, pred, cfg.merge, std, cut)
         if not splits:
             return dets, fully_visible, {}
         fits = {}
         for s in splits:
+            if not s.owned.any():
+                continue  # cut by the frame: left whole
             m = s.members
             blob = np.broadcast_to(np.asarray(dets[s.det].box, dtype=float), (len(m), 4))
             xy, cov = shift_fit(self.cal, rel[m], centres[m], blob, s.owned, 2.0 * cfg.measurement_px, bounded=~s.owned)

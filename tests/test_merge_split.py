@@ -21,6 +21,18 @@ def test_queue_blob_is_split_at_the_members_own_sides() -> None:
     assert s.owned[0, 0] and not s.owned[0, 2] and s.owned[1, 2] and not s.owned[1, 0]
 
 
+def test_a_blob_the_frame_cuts_is_left_whole() -> None:
+    # The queue of the first test at the frame's left edge: the blob's left side is the frame's, and how
+    # far the cut car goes on beyond it is unknown.  It is known to hold both, and told apart by neither.
+    a = np.array([-20.0, 200.0, 60.0, 260.0])
+    b = np.array([50.0, 205.0, 140.0, 262.0])
+    blob = np.array([[0.0, 199.0, 142.0, 263.0]])
+    open_sides = np.array([[True, False, False, False]])
+    (s,) = split_merged(blob, np.stack([a + [3, 2, 3, 2], b - [2, 1, 2, 1]]), open_sides=open_sides)
+    assert s.members.tolist() == [0, 1] and not s.owned.any()
+    assert split_merged(blob, np.stack([a, b]))[0].owned.any()  # uncut, it is told apart
+
+
 def test_a_single_vehicle_is_not_split() -> None:
     blob = np.array([[100.0, 100.0, 200.0, 160.0]])
     pred = np.array([[101.0, 99.0, 199.0, 161.0], [400.0, 100.0, 480.0, 150.0]])
