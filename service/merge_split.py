@@ -153,15 +153,16 @@ def split_merged(
     det_boxes: np.ndarray,
     pred_boxes: np.ndarray,
     config: MergeConfig | None = None,
-    pred_std: np.ndarray | float = 1.0,
+    side_std: Callable[[np.ndarray], np.ndarray] | None = None,
     open_sides: np.ndarray | None = None,
 ) -> list[MergeSplit]:
     """The detections (N,4) that hold two or more predicted track boxes (M,4), told apart.
 
     A track belongs to the detection covering most of its predicted box (at least
     ``min_cover``).  A detection is split when at least two of its tracks own one of its sides
-    (`side_owners`; ``pred_std`` (M,4) says in pixels how sure each predicted side is from where the
-    vehicle is predicted on the road, to which the box's own size uncertainty is added); members
+    (`side_owners`; ``side_std(members)`` gives, in pixels (len(members),4), how sure those tracks'
+    predicted sides are from where they are predicted on the road, 1 px without it, to which the box's
+    own size uncertainty is added: asked only of the members of a blob that is told apart); members
     owning none (hidden behind the others) get no box of their own.  A detection with a side the
     frame's edge made (``open_sides``, (N,4)) is not told apart (returned with no side owned): how far
     its members go on beyond the frame is unknown, so its sides say too little of them.
@@ -171,9 +172,6 @@ def split_merged(
     pred = np.asarray(pred_boxes, dtype=float).reshape(-1, 4)
     if det.shape[0] == 0 or pred.shape[0] < 2:
         return []
-    std = np.hypot(
-        np.broadcast_to(np.asarray(pred_std, dtype=float), pred.shape), side_tolerance(pred, cfg.side_size_std, 0.0)
-    )
     with np.errstate(invalid="ignore", divide="ignore"):
         cover = _intersection(pred, det) / _area(pred)[:, None]  # (M,N)
     cover = np.nan_to_num(cover)
@@ -195,9 +193,9 @@ def split_merged(
         np.fill_diagonal(iou, 0.0)
         if np.nan_to_num(iou).max() > cfg.max_mutual_iou:
             continue
-        owner = side_owners(
-            det[d], pm, side_tolerance(pm, cfg.side_tol, cfg.side_tol_px), std[members], cfg.owner_share
-        )
+        road_std = np.ones_like(pm) if side_std is None else side_std(members)
+        std = np.hypot(road_std, side_tolerance(pm, cfg.side_size_std, 0.0))
+        owner = side_owners(det[d], pm, side_tolerance(pm, cfg.side_tol, cfg.side_tol_px), std, cfg.owner_share)
         holders = np.unique(owner[owner >= 0])
         if holders.size < 2:
             continue

@@ -304,11 +304,14 @@ class CameraPipeline:
             return dets, fully_visible, {}
         centres, pcov = self._predicted_now(np.asarray(ids, dtype=np.int64), t)
         rel = self._known_shapes(ids)
-        pred, jac = extent_jacobian(lambda c: box_extents(self.cal, rel, c), centres)
-        std = predicted_side_std(jac, pcov, 2.0 * cfg.measurement_px)
         det_boxes = boxes_of(dets)
         cut = border_sides(det_boxes, self._frame_size, (cfg.filters or FilterConfig()).border_margin)
-        splits = split_merged(det_boxes, pred, cfg.merge, std, cut)
+
+        def side_std(m: np.ndarray) -> np.ndarray:
+            _, jac = extent_jacobian(lambda c: box_extents(self.cal, rel[m], c), centres[m])
+            return predicted_side_std(jac, pcov[m], 2.0 * cfg.measurement_px)
+
+        splits = split_merged(det_boxes, box_extents(self.cal, rel, centres), cfg.merge, side_std, cut)
         if not splits:
             return dets, fully_visible, {}
         fits = {}

@@ -100,18 +100,27 @@ def _supersampled(polys: list[np.ndarray], x0: int, y0: int, ss: int) -> list[np
     return out
 
 
+def _canvas(img: np.ndarray, polys: list[np.ndarray]) -> tuple[tuple[int, int, int, int, int], list[np.ndarray]] | None:
+    """The window of ``img`` that polygons (k,2 float pixels) touch with its samples per pixel side
+    (`_roi`), and the polygons in fixed point on its supersampled canvas (`_supersampled`); None: none in view."""
+    win = _roi(polys, img.shape[1], img.shape[0]) if polys else None
+    if win is None:
+        return None
+    x0, y0, _, _, ss = win
+    return win, _supersampled(polys, x0, y0, ss)
+
+
 def composite_polygons(img: np.ndarray, polys: list[np.ndarray], colours: list[tuple[float, float, float]]) -> None:
     """Paint convex polygons (k,2 float pixels), later over earlier, onto ``img`` (BGR uint8) in place, each
     pixel blended by the exact share of it they cover (to 1/`SUPERSAMPLE` of a pixel)."""
-    h, w = img.shape[:2]
-    win = _roi(polys, w, h) if polys else None
-    if win is None:
+    canvas = _canvas(img, polys)
+    if canvas is None:
         return
-    x0, y0, x1, y1, ss = win
+    (x0, y0, x1, y1, ss), qs = canvas
     size = ((y1 - y0) * ss, (x1 - x0) * ss)
     col = np.zeros((*size, 3), np.uint8)
     cover = np.zeros(size, np.uint8)
-    for q, c in zip(_supersampled(polys, x0, y0, ss), colours, strict=True):
+    for q, c in zip(qs, colours, strict=True):
         cv2.fillConvexPoly(col, q, tuple(float(v) for v in c), cv2.LINE_8, SHIFT)
         cv2.fillConvexPoly(cover, q, 255, cv2.LINE_8, SHIFT)
     down = (x1 - x0, y1 - y0)
@@ -125,13 +134,12 @@ def composite_polygons(img: np.ndarray, polys: list[np.ndarray], colours: list[t
 def darken_polygons(img: np.ndarray, polys: list[np.ndarray], strengths: list[int]) -> None:
     """Multiply ``img`` (BGR uint8) in place by ``(255 - strength) / 255`` inside each polygon (k,2 float
     pixels; later ones replace earlier where they overlap), pixels by the share covered (`composite_polygons`)."""
-    h, w = img.shape[:2]
-    win = _roi(polys, w, h) if polys else None
-    if win is None:
+    canvas = _canvas(img, polys)
+    if canvas is None:
         return
-    x0, y0, x1, y1, ss = win
+    (x0, y0, x1, y1, ss), qs = canvas
     keep = np.full(((y1 - y0) * ss, (x1 - x0) * ss), 255, np.uint8)
-    for q, strength in zip(_supersampled(polys, x0, y0, ss), strengths, strict=True):
+    for q, strength in zip(qs, strengths, strict=True):
         cv2.fillConvexPoly(keep, q, 255 - strength, cv2.LINE_8, SHIFT)
     keep = cv2.resize(keep, (x1 - x0, y1 - y0), interpolation=cv2.INTER_AREA)
     sub = img[y0:y1, x0:x1]
