@@ -7,7 +7,7 @@ unknown names are refused so that a typo does not silently leave a default in fo
 
 from __future__ import annotations
 
-from typing import Annotated
+from typing import Annotated, Literal
 
 from pydantic import BaseModel, ConfigDict, Field, model_validator
 
@@ -59,7 +59,16 @@ class DangerConfig(BaseModel):
         "1.5 s or so); on the synthetic world 1.5 s gives crash warnings 0.6-1.4 s ahead and no false ones, "
         "while longer horizons mostly predict ordinary approaches that end in braking",
     )
-    crash_danger: Prob = Field(0.5, description="crash_predicted when a cell's danger reaches this")
+    crash_measure: Literal["cell", "collision"] = Field(
+        "cell",
+        description="what crash_danger is compared with: 'cell', the danger map's highest cell between the pair"
+        " (DESIGN.md step 6); 'collision', the probability that their predicted footprints overlap"
+        " (service.collision), which a sliver of overlap (a sideswipe, a glancing rear-end) reaches while no"
+        " cell does. 'collision' warns sooner but also of approaches that end in braking: on the synthetic"
+        " suites, at crash_danger 0.7, one crash more warned of (late) on three suites of four, and one false"
+        " warning more on three (README, danger section)",
+    )
+    crash_danger: Prob = Field(0.5, description="crash_predicted when the danger (crash_measure) reaches this")
     crash_predicted_sustain_s: NonNeg = Field(0.16, description="danger must stay high this long")
     predict_min_obs: Annotated[int, Field(ge=1)] = Field(
         6, description="crash_predicted only for tracks with this many fixes (a young track's velocity is a guess)"

@@ -28,6 +28,7 @@ import numpy as np
 import scipy.fft
 from scipy import ndimage
 
+from service.collision import collision_probability
 from service.danger_config import DangerConfig
 from service.gaps import quads_touch
 from service.safety import VehicleBatch, inside_convex
@@ -499,7 +500,8 @@ def danger_map(batch: VehicleBatch, cfg: DangerConfig | None = None, keep_grid: 
     var = np.maximum(np.stack([cov_k[..., 0, 0], cov_k[..., 1, 1]], axis=-1), 0.0).transpose(1, 0, 2)  # (K, N, 2)
     lo = (batch.footprint.min(axis=1)[:, None, :] + shift).transpose(1, 0, 2)  # (K, N, 2)
     hi = (batch.footprint.max(axis=1)[:, None, :] + shift).transpose(1, 0, 2)
-    cand_k, owner_all, group_all = _groups(_close_pairs(lo, hi, var, cfg.candidate_sigmas))
+    close = _close_pairs(lo, hi, var, cfg.candidate_sigmas)
+    cand_k, owner_all, group_all = _groups(close)
     if len(owner_all) == 0:
         return DangerMapResult(hz, peak, peak_xy)
     n_groups = int(group_all.max()) + 1
@@ -518,8 +520,9 @@ def danger_map(batch: VehicleBatch, cfg: DangerConfig | None = None, keep_grid: 
             w = canvas[g, 2]
             r, col = divmod(int(np.argmax(danger[start[g] : start[g] + w * canvas[g, 3]])), int(w))
             peak_xy[kk] = (canvas[g, :2] + np.array([col, r]) + 0.5) * c
-    preds: dict[tuple[int, int], CrashPrediction] = {}
-    for g in np.nonzero(gmax >= cfg.crash_danger)[0]:
+    by_cell = cfg.crash_measure == "cell"
+    preds = {} if by_cell else _collision_predictions(batch, close, hz_idx, cfg)
+    for g in np.nonzero(gmax >= cfg.crash_danger)[0] if by_cell else ():
         lo_idx, (w, h) = canvas[g, :2], canvas[g, 2:]
         dmap = danger[start[g] : start[g] + w * h].reshape(h, w)
         sel = np.nonzero(group_all == g)[0]
@@ -557,6 +560,40 @@ def danger_map(batch: VehicleBatch, cfg: DangerConfig | None = None, keep_grid: 
     out = sorted(preds.values(), key=lambda pr: pr.pair)
     _refine_contacts(batch, out)
     return DangerMapResult(hz, peak, peak_xy, out, grid)
+
+
+def _collision_predictions(
+    batch: VehicleBatch, close: np.ndarray, hz_idx: np.ndarray, cfg: DangerConfig
+) -> dict[tuple[int, int], CrashPrediction]:
+    """Crash predictions from the pairs' overlap probabilities (`service.collision`) at every horizon.
+
+    ``close`` (K horizons, N, N) holds the candidate pairs (`_close_pairs`): any other pair overlaps with
+    under a few per cent probability.  A pair is predicted to crash at the earliest horizon whose overlap
+    probability reaches ``crash_danger``; its danger is the highest over the horizons, its location
+    the midpoint of the two predicted centres there (`_refine_contacts` moves it to the contact).
+    """
+    kk, a, b = np.nonzero(close)
+    if len(kk) == 0:
+        return {}
+    h = hz_idx[kk]
+    shape = batch.footprint - batch.pos[:, None, :]
+    prob = collision_probability(
+        shape[a], shape[b], batch.pred_mean[a, h], batch.pred_mean[b, h], batch.pred_cov[a, h], batch.pred_cov[b, h]
+    )
+    preds: dict[tuple[int, int], CrashPrediction] = {}
+    ids = batch.ids
+    for q in np.nonzero(prob >= cfg.crash_danger)[0].tolist():  # (kk ascending: earliest horizon first)
+        ia, ib = int(a[q]), int(b[q])
+        pair = (int(ids[ia]), int(ids[ib])) if ids[ia] < ids[ib] else (int(ids[ib]), int(ids[ia]))
+        cur = preds.get(pair)
+        if cur is None:
+            mid = 0.5 * (batch.pred_mean[ia, h[q]] + batch.pred_mean[ib, h[q]])
+            preds[pair] = CrashPrediction(
+                pair, float(batch.horizons[h[q]]), float(prob[q]), (float(mid[0]), float(mid[1]))
+            )
+        else:
+            cur.danger = max(cur.danger, float(prob[q]))
+    return preds
 
 
 def _refine_contacts(batch: VehicleBatch, preds: list[CrashPrediction], steps: int = 32) -> None:
