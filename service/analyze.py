@@ -1,8 +1,8 @@
 """`crashcast analyze`: run the pipeline over one video file and write its results.
 
 Outputs in the chosen folder: ``system.json`` (BrnoCompSpeed system-result format plus
-``speed_kmh`` per car: the median of its measured frames' speeds, null for a track that never had six
-fixes on one course), ``states.jsonl`` (one line a frame), ``alerts.jsonl`` (one line an alert or
+``speed_kmh`` per car: the median of its measured frames' speeds from its sixth fix on one course, null
+for a track that never had six), ``states.jsonl`` (one line a frame), ``alerts.jsonl`` (one line an alert or
 incident update) and ``timing.json`` (frames, wall seconds, ms per stage, the video).
 """
 
@@ -56,19 +56,32 @@ class CarTrack:
     frames: list[int] = field(default_factory=list)
     pos_x: list[float] = field(default_factory=list)
     pos_y: list[float] = field(default_factory=list)
-    speeds_kmh: list[float] = field(default_factory=list)  # the smoothed speed at each of ``frames``
-    settled: bool = False  # the track reached `SETTLED_FIXES` fixes on one course
+    # the smoothed speed at each of ``frames`` at which the track had `SETTLED_FIXES` fixes on one course
+    speeds_kmh: list[float] = field(default_factory=list)
+    settled: bool = False  # the track reached `SETTLED_FIXES` fixes on one course in a measured frame
+
+    def add(self, frame: int, contact_px: np.ndarray, speed_kmh: float, fixes: int) -> None:
+        """A measured frame: its road-contact image point, and its speed if the track had ``fixes`` enough."""
+        self.frames.append(frame)
+        self.pos_x.append(float(contact_px[0]))
+        self.pos_y.append(float(contact_px[1]))
+        if fixes >= SETTLED_FIXES:
+            self.speeds_kmh.append(speed_kmh)
+            self.settled = True
 
     @property
     def speed_kmh(self) -> float | None:
-        """The car's speed: the median of its measured frames' speeds; None for a track that never had
-        `SETTLED_FIXES` fixes (its speeds are guesses).
+        """The car's speed: the median of its measured frames' speeds once its track had `SETTLED_FIXES`
+        fixes on one course; None for a track that never had them in a measured frame.
 
         Not the speed at its last appearance (the paper's): a car leaves the view far away or cut by
-        the frame's edge, where the fixes are worst; the median is robust to those and to a young
-        track's first guesses.  On the synthetic suite it is 4.0 / 1.4 km/h (mean / median) off the car's
-        mean speed against 4.8 / 2.1 km/h at the last appearance (2.4 / 0.8 against 3.2 / 1.3 for cars at a
-        steady speed, whose mean is a few far tracks at night).
+        the frame's edge, where the fixes are worst; the median is robust to those.  A young track's
+        first speeds are the filter's first guesses (a far track's read 100-400 km/h) and are left
+        out, not outvoted: a car seen for 10-30 frames has too few others for the median to outvote
+        five guesses.  (On the development suite that took the speed per car against its true speed
+        over the same frames from 1.731 / 0.818 to 1.714 / 0.796 km/h, mean / median, and steady cars'
+        from 1.338 / 0.762 to 1.244 / 0.681.  Weighting the median by the filter's speed variance did
+        worse: 2.067 / 0.789, the variance being overconfident on merged blobs' fixes.)
         """
         return float(np.median(self.speeds_kmh)) if self.settled and self.speeds_kmh else None
 
@@ -147,11 +160,7 @@ def analyze_video(
                 if rec is None or rec.contact_px is None or not rec.measured or rec.cut:
                     continue
                 car = cars.setdefault(v.id, CarTrack(cls=v.cls))
-                car.frames.append(idx)
-                car.pos_x.append(float(rec.contact_px[0]))
-                car.pos_y.append(float(rec.contact_px[1]))
-                car.speeds_kmh.append(v.speed_kmh)
-                car.settled = car.settled or fixes.get(v.id, 0) >= SETTLED_FIXES
+                car.add(idx, rec.contact_px, v.speed_kmh, fixes.get(v.id, 0))
             if annotated is not None:
                 if writer is None:  # (a container that did not give the frame size)
                     writer = _annotated_writer(annotated, info.fps, (frame.shape[1], frame.shape[0]))

@@ -56,7 +56,7 @@ def test_outputs_follow_the_formats(rear_end: tuple[Path, Path]) -> None:
     assert {"decode", "detect", "track", "box3d", "kinematics", "danger"} <= set(timing["ms_per_frame"])
 
 
-def test_a_cars_speed_is_the_median_of_its_measured_frames(rear_end: tuple[Path, Path]) -> None:
+def test_a_cars_speed_is_the_median_of_its_settled_measured_frames(rear_end: tuple[Path, Path]) -> None:
     _, out = rear_end
     speed_at: dict[tuple[int, int], float] = {}
     for line in (out / "states.jsonl").read_text().splitlines():
@@ -65,10 +65,29 @@ def test_a_cars_speed_is_the_median_of_its_measured_frames(rear_end: tuple[Path,
             speed_at[(v["id"], st["frame"])] = v["speed_kmh"]
     cars = json.loads((out / "system.json").read_text())["cars"]
     assert cars
+    skipped = []
     for car in cars:
         speeds = [speed_at[(car["id"], f)] for f in car["frames"]]
-        if car["speed_kmh"] is not None:
-            assert car["speed_kmh"] == pytest.approx(float(np.median(speeds)), abs=1e-9)
+        if car["speed_kmh"] is None:
+            continue
+        # The median of the frames from the track's sixth fix on one course (`CarTrack.add`): a suffix
+        # of its measured frames here (its fixes before them were cut by the frame, or re-anchored).
+        k = [k for k in range(len(speeds)) if car["speed_kmh"] == pytest.approx(float(np.median(speeds[k:])), abs=1e-9)]
+        assert k, f"car {car['id']}: {car['speed_kmh']} is no median of its last measured frames"
+        skipped.append(k[0])
+    assert max(skipped) >= SETTLED_FIXES - 1  # the young tracks' first guesses are left out
+
+
+def test_a_young_tracks_first_speeds_are_left_out() -> None:
+    car = CarTrack(cls="car")
+    guesses = [113.0, 365.0, 425.0, 97.0, 240.0]  # a far track's first velocities: the filter's guesses
+    for f, v in enumerate(guesses, start=1):
+        car.add(f, np.array([10.0, 20.0]), v, fixes=f)
+    assert car.speed_kmh is None and car.frames == [1, 2, 3, 4, 5]
+    for f in range(6, 10):
+        car.add(f, np.array([10.0, 20.0]), 88.0 + f, fixes=f)
+    assert car.settled and car.speed_kmh == pytest.approx(float(np.median([94.0, 95.0, 96.0, 97.0])))
+    assert len(car.frames) == len(car.pos_x) == len(car.pos_y) == 9
 
 
 def test_a_track_that_never_settled_has_no_speed() -> None:
