@@ -3,13 +3,30 @@
 from __future__ import annotations
 
 import json
+from collections.abc import Callable
 from pathlib import Path
+from typing import Any
 
 import typer
+from pydantic import ValidationError
 
 from service.calibration import CalibrationError
 from service.calibration_file import load_calibration
 from service.video import VideoError, open_video
+
+
+def _key_values(items: list[str], flag: str, fail: Callable[[str], None]) -> dict[str, Any]:
+    """``KEY=VALUE`` options as a dict, each VALUE read as JSON where it is JSON (else the string)."""
+    out: dict[str, Any] = {}
+    for item in items:
+        key, sep, raw = item.partition("=")
+        if not sep or not key:
+            fail(f"{flag} expects KEY=VALUE, got {item!r}")
+        try:
+            out[key] = json.loads(raw)
+        except json.JSONDecodeError:
+            out[key] = raw
+    return out
 
 
 def register(app: typer.Typer) -> None:
@@ -28,6 +45,12 @@ def analyze(
     speed_limit: float | None = typer.Option(None, "--speed-limit", help="speed limit km/h (speeding alerts)"),
     detector_option: list[str] = typer.Option(
         [], "--detector-option", help="detector knob KEY=VALUE (repeatable; VALUE as JSON), e.g. work_width=960"
+    ),
+    threshold: list[str] = typer.Option(
+        [],
+        "--threshold",
+        help="danger threshold KEY=VALUE (repeatable; VALUE as JSON; names as in a camera config's thresholds,"
+        " service/danger_config.py), e.g. ttc_s=2.0 or crash_measure=collision",
     ),
     quiet: bool = typer.Option(False, "--quiet", "-q", help="no progress bar"),
 ) -> None:
@@ -57,15 +80,14 @@ def analyze(
         roi_pts = load_roi(roi)
     except (ValueError, OSError) as err:
         fail(str(err))
-    opts: dict = {}
-    for item in detector_option:
-        key, sep, raw = item.partition("=")
-        if not sep or not key:
-            fail(f"--detector-option expects KEY=VALUE, got {item!r}")
-        try:
-            opts[key] = json.loads(raw)
-        except json.JSONDecodeError:
-            opts[key] = raw
+    opts = _key_values(detector_option, "--detector-option", fail)
+    thresholds = _key_values(threshold, "--threshold", fail)
+    if speed_limit:
+        thresholds.setdefault("speed_limit_kmh", speed_limit)
+    try:
+        danger = DangerConfig(**thresholds)
+    except ValidationError as err:
+        fail("--threshold: " + "; ".join(f"{'.'.join(map(str, e['loc']))}: {e['msg']}" for e in err.errors()))
     if detector == "onnx":
         if model is None:
             fail("--detector onnx needs --model PATH to an ONNX detection model")
@@ -76,7 +98,6 @@ def analyze(
         det = make_detector(detector, **opts)
     except (DetectorError, OSError) as err:
         fail(str(err))
-    danger = DangerConfig(speed_limit_kmh=speed_limit) if speed_limit else DangerConfig()
     config = PipelineConfig(roi=roi_pts, danger=danger)
 
     total = info.frames if max_frames is None else min(max_frames, info.frames or max_frames)
