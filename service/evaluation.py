@@ -693,7 +693,7 @@ def markdown_table(summary: dict) -> str:
             "2.77 / 1.86",
         ),
         (
-            "Speed per car, `system.json` (median of its frames; km/h)",
+            "Speed per car, `system.json` (median of its settled frames; km/h)",
             _fmt(s["speed_car_abs_kmh"]["mean"]),
             _fmt(s["speed_car_abs_kmh"]["median"]),
             "-",
