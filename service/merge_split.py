@@ -94,10 +94,11 @@ class MergeSplit:
 
 
 def side_gaps(outer: np.ndarray, inner: np.ndarray) -> np.ndarray:
-    """(K,4) pixels: how far inside each side of ``outer`` (4,) each ``inner`` extent's (K,4) side lies."""
-    outer = np.asarray(outer, dtype=float)
+    """(K,4) pixels: how far inside each side of ``outer`` (4,), or of each ``outer[k]`` (K,4), each
+    ``inner`` extent's (K,4) side lies (negative: it reaches beyond)."""
+    outer = np.asarray(outer, dtype=float).reshape(-1, 4)
     inner = np.asarray(inner, dtype=float).reshape(-1, 4)
-    return np.concatenate([inner[:, :2] - outer[None, :2], outer[None, 2:] - inner[:, 2:]], axis=1)
+    return np.concatenate([inner[:, :2] - outer[:, :2], outer[:, 2:] - inner[:, 2:]], axis=1)
 
 
 def side_owners(
@@ -251,11 +252,15 @@ def clipped_extents(
 
 
 def extent_jacobian(
-    extents: Callable[[np.ndarray], np.ndarray], centres: np.ndarray, step: float = 0.05
+    extents: Callable[[np.ndarray], np.ndarray],
+    centres: np.ndarray,
+    step: float = 0.05,
+    base: np.ndarray | None = None,
 ) -> tuple[np.ndarray, np.ndarray]:
-    """The image extents (K,4) ``extents(centres)`` of boxes at road centres (K,2), and (K,4,2)
-    pixels per metre how each side moves with the centre (finite differences of ``step`` m)."""
-    base = extents(centres)
+    """The image extents (K,4) ``extents(centres)`` of boxes at road centres (K,2) (``base``, where the
+    caller has them already), and (K,4,2) pixels per metre how each side moves with the centre (finite
+    differences of ``step`` m)."""
+    base = extents(centres) if base is None else base
     return base, np.stack([(extents(centres + step * e) - base) / step for e in np.eye(2)], axis=2)
 
 
@@ -299,7 +304,6 @@ def shift_fit(
     obs = np.asarray(observed, dtype=float).reshape(-1, 4)
     own = np.asarray(owned, dtype=bool).reshape(-1, 4)
     bound = np.zeros_like(own) if bounded is None else np.asarray(bounded, dtype=bool).reshape(-1, 4) & ~own
-    outward = np.array([1.0, 1.0, -1.0, -1.0])  # (observed - side) > 0: the box reaches beyond the observed side
     k = c.shape[0]
     prior = np.eye(2) / prior_std_m**2
     info = np.broadcast_to(prior, (k, 2, 2))
@@ -311,7 +315,7 @@ def shift_fit(
 
     for _ in range(iterations):
         base, jac = extent_jacobian(extents, c)
-        w = (own | (bound & ((obs - base) * outward > side_std_px))) / side_std_px**2
+        w = (own | (bound & (side_gaps(obs, base) < -side_std_px))) / side_std_px**2
         r = np.where(w > 0, obs - base, 0.0)
         info = np.einsum("ksa,ks,ksb->kab", jac, w, jac) + prior
         grad = np.einsum("ksa,ks,ks->ka", jac, w, r)

@@ -26,6 +26,7 @@ from service.merge_split import (
     extent_jacobian,
     predicted_side_std,
     shift_fit,
+    side_gaps,
     side_tolerance,
     split_merged,
 )
@@ -307,11 +308,13 @@ class CameraPipeline:
         det_boxes = boxes_of(dets)
         cut = border_sides(det_boxes, self._frame_size, (cfg.filters or FilterConfig()).border_margin)
 
+        predicted = box_extents(self.cal, rel, centres)
+
         def side_std(m: np.ndarray) -> np.ndarray:
-            _, jac = extent_jacobian(lambda c: box_extents(self.cal, rel[m], c), centres[m])
+            _, jac = extent_jacobian(lambda c: box_extents(self.cal, rel[m], c), centres[m], base=predicted[m])
             return predicted_side_std(jac, pcov[m], 2.0 * cfg.measurement_px)
 
-        splits = split_merged(det_boxes, box_extents(self.cal, rel, centres), cfg.merge, side_std, cut)
+        splits = split_merged(det_boxes, predicted, cfg.merge, side_std, cut)
         if not splits:
             return dets, fully_visible, {}
         fits = {}
@@ -400,7 +403,7 @@ class CameraPipeline:
         tol = side_tolerance(fit, cfg.merge.side_tol, cfg.merge.side_tol_px)
         # On a cut side the whole box must reach the border (to the tolerance of a side fit): how far
         # each fitted side stays inside the frame, in pixels.
-        inside = (fit - np.array([margin, margin, w - 1 - margin, h - 1 - margin])) * np.array([1, 1, -1, -1])
+        inside = side_gaps(np.array([margin, margin, w - 1 - margin, h - 1 - margin]), fit)
         ok = self._fit_agrees(xy, cov, centres, pcov, fit) & np.all(~cut | (inside <= tol), axis=1)
         out: dict[int, tuple[np.ndarray, np.ndarray]] = {}
         for k in np.nonzero(ok)[0].tolist():
