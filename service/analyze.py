@@ -23,14 +23,9 @@ from service.annotate import annotate_frame
 from service.calibration import Calibration
 from service.detect.base import Detector
 from service.output_folder import OutputPathError, output_folder
-from service.pipeline import STAGES, CameraPipeline, PipelineConfig
+from service.pipeline import SETTLED_FIXES, STAGES, CameraPipeline, PipelineConfig
 from service.types import Detection
 from service.video import frames, in_thread
-
-# A car in system.json has a speed once its track has had six fixes on one course (since its position last
-# jumped: the batch's ``n_obs``): a younger course's velocity is mostly the filter's first guesses (a far
-# track's first fixes, metres apart, read 100-400 km/h), and the paper leaves a track's first five out too.
-SETTLED_FIXES = 6
 
 ProgressFn = Callable[[int, int], None]
 

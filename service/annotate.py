@@ -8,6 +8,7 @@ import numpy as np
 from service.box3d import EDGES_U, EDGES_V, EDGES_W
 from service.calibration import Calibration
 from service.geometry import road_to_image
+from service.pipeline import SETTLED_FIXES
 from service.schemas import Alert
 
 COLOURS = {"u": (255, 160, 0), "v": (0, 200, 0), "w": (0, 0, 255)}  # BGR, as the paper's figure
@@ -44,7 +45,9 @@ def annotate_frame(frame: np.ndarray, cal: Calibration, result, alerts: list[Ale
             cv2.polylines(out, [np.round(fp).astype(np.int32)], True, (255, 255, 255), scale, cv2.LINE_AA)
         anchor = fp.min(axis=0) if np.all(np.isfinite(fp)) else None
         if anchor is not None:
-            label = f"#{vid} {batch.speed[k] * 3.6:.0f} km/h"
+            # (an unsettled speed is the filter's first guess: not drawn as if measured)
+            speed = f"{batch.speed[k] * 3.6:.0f}" if batch.n_obs[k] >= SETTLED_FIXES else "--"
+            label = f"#{vid} {speed} km/h"
             cv2.putText(
                 out, label, _pt(anchor - [0, 6 * scale]), cv2.FONT_HERSHEY_SIMPLEX, 0.5 * scale, (0, 0, 0), 3 * scale
             )

@@ -37,6 +37,12 @@ from service.types import Detection, Track
 
 KMH = 3.6
 REPORTED_HORIZONS = (0.12, 0.24)  # the paper's, written into every vehicle state
+# A vehicle's speed is settled once its track has had six fixes on one course (since its position last
+# jumped: the batch's ``n_obs``, what the danger engine's ``predict_min_obs`` counts too).  A younger course's
+# velocity is mostly the filter's first guesses: two fixes 0.04 s apart, each off by tenths of a metre, give
+# metres a second (a far track's first speeds read 100-650 km/h), and the paper leaves a track's first five
+# out of its figures.  States say so (``speed_settled``), so that a dashboard does not show such a guess.
+SETTLED_FIXES = 6
 # The danger map looks at snapshots: between two of them a fast-closing pair can touch and, in its
 # constant-velocity prediction, pass through the other (4.5 m bodies closing at 20 m/s overlap for
 # under half a second).  0.75 s closes the widest gap where a warning still has time to act.
@@ -823,6 +829,7 @@ class CameraPipeline:
                 },
                 heading_deg=float(np.degrees(np.arctan2(batch.vel[k, 1], batch.vel[k, 0]))),
                 accel_mps2=float(np.linalg.norm(batch.acc[k])),
+                speed_settled=bool(batch.n_obs[k] >= SETTLED_FIXES),
             )
             for k, i in enumerate(batch.ids.tolist())
         ]

@@ -35,6 +35,11 @@ class VehicleState(BaseModel):
     pred: dict[str, XY] = Field(default_factory=dict, description="horizon in seconds -> predicted [x, y] m")
     heading_deg: float | None = None
     accel_mps2: float | None = None
+    speed_settled: bool | None = Field(
+        default=None,
+        description="False while the track has had fewer than six fixes on its course: speed, heading and"
+        " predictions are then the filter's first guesses (off by tens of km/h), not measurements",
+    )
 
     model_config = ConfigDict(extra="forbid", populate_by_name=True)
 

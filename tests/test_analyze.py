@@ -15,7 +15,7 @@ from service.analyze import SETTLED_FIXES, CarTrack
 from service.schemas import Alert, FrameState
 from service.synth.render import render_scene
 from service.synth.scenes import make_scene
-from service.synth.truth import SceneTruth, VehicleTruth
+from service.synth.truth import SceneTruth, VehicleTruth, load_truth
 
 
 def _cli(*args: str, timeout: float = 600) -> subprocess.CompletedProcess:
@@ -76,6 +76,38 @@ def test_a_cars_speed_is_the_median_of_its_settled_measured_frames(rear_end: tup
         assert k, f"car {car['id']}: {car['speed_kmh']} is no median of its last measured frames"
         skipped.append(k[0])
     assert max(skipped) >= SETTLED_FIXES - 1  # the young tracks' first guesses are left out
+
+
+def test_states_mark_the_first_guesses_of_young_tracks(rear_end: tuple[Path, Path]) -> None:
+    """``speed_settled`` is False while a track has had fewer than six fixes on its course: those speeds are
+    the filter's first guesses, far worse than the rest (a dashboard shows them as such), and system.json's
+    speed of a car is the median of exactly its settled measured frames."""
+    scene, out = rear_end
+    truth = load_truth(scene)
+    at = {(v.id, f): k for v in truth.vehicles for k, f in enumerate(v.frame)}
+    by_frame: dict[int, list] = {}
+    for v in truth.vehicles:
+        for f in v.frame:
+            by_frame.setdefault(f, []).append(v)
+    err = {True: [], False: []}
+    state_of: dict[tuple[int, int], dict] = {}
+    for line in (out / "states.jsonl").read_text().splitlines():
+        st = json.loads(line)
+        for e in st["vehicles"]:
+            assert isinstance(e["speed_settled"], bool)
+            state_of[(e["id"], st["frame"])] = e
+            near = [(np.hypot(e["x_m"] - v.x_m[at[v.id, st["frame"]]], e["y_m"] - v.y_m[at[v.id, st["frame"]]]), v)
+                    for v in by_frame.get(st["frame"], [])]  # fmt: skip
+            if near and min(near, key=lambda d: d[0])[0] < 2.5:
+                v = min(near, key=lambda d: d[0])[1]
+                err[e["speed_settled"]].append(abs(e["speed_kmh"] - v.speed_kmh[at[v.id, st["frame"]]]))
+    assert len(err[False]) >= 10 and len(err[True]) >= 500, {k: len(x) for k, x in err.items()}
+    assert np.median(err[False]) > 2 * np.median(err[True]), (np.median(err[False]), np.median(err[True]))
+    for car in json.loads((out / "system.json").read_text())["cars"]:
+        settled = [
+            state_of[(car["id"], f)]["speed_kmh"] for f in car["frames"] if state_of[(car["id"], f)]["speed_settled"]
+        ]
+        assert car["speed_kmh"] == (pytest.approx(float(np.median(settled)), abs=1e-9) if settled else None), car["id"]
 
 
 def test_a_young_tracks_first_speeds_are_left_out() -> None:

@@ -230,13 +230,15 @@ class Browser:
 
 
 # ---------------------------------------------------------------------------- the scene a worker would publish
-def vehicle(vid: int, cls: str, x: float, y: float, length: float, width: float, speed: float) -> VehicleState:
+def vehicle(
+    vid: int, cls: str, x: float, y: float, length: float, width: float, speed: float, settled: bool | None = None
+) -> VehicleState:
     fp = [(x - length / 2, y - width / 2), (x + length / 2, y - width / 2), (x + length / 2, y + width / 2),
           (x - length / 2, y + width / 2)]  # fmt: skip
     v = speed / 3.6
     return VehicleState(
         id=vid, cls=cls, x_m=x, y_m=y, speed_kmh=speed, footprint_m=fp, image_box=(100, 100, 160, 140),
-        pred={"0.5": (x + 0.5 * v, y), "1.0": (x + v, y), "2.0": (x + 2 * v, y)},
+        pred={"0.5": (x + 0.5 * v, y), "1.0": (x + v, y), "2.0": (x + 2 * v, y)}, speed_settled=settled,
     )  # fmt: skip
 
 
@@ -371,6 +373,19 @@ def test_dashboard_shows_cameras_vehicles_and_alerts_live_and_once(
                 "document.querySelector('#vehicle-rows tr[data-vehicle=\"7\"]').innerText.includes('91')",
                 "the live state of frame 1201",
             )
+            # A vehicle whose track has just begun: its speed is the filter's first guess, shown as unsettled.
+            young = vehicle(15, "car", 40.0, -1.75, 4.5, 1.8, 412.0, settled=False)
+            store.publish_state(
+                CAM, FrameState(frame=1202, t=48.08, vehicles=[*faster, young], camera=CAM, captured_at=now)
+            )
+            row15 = "document.querySelector('#vehicle-rows tr[data-vehicle=\"15\"]')"
+            await b.wait(row15, "the young track's row")
+            cells = (await b.js(f"{row15}.innerText")).split("\t")
+            assert cells[2] == "…" and "412" not in cells, cells
+            assert "settling" in await b.js(f"{row15}.cells[2].title")
+            assert (await b.js("document.querySelector('#vehicle-rows tr[data-vehicle=\"7\"]').innerText")).split("\t")[
+                2
+            ] == "91"
             await asyncio.sleep(0.3)  # let the canvas and the frame settle for the picture
             shot = await b.send("Page.captureScreenshot", format="png")
             shot_path.write_bytes(base64.b64decode(shot["data"]))

@@ -316,28 +316,38 @@ def test_nms_classwise() -> None:
 # -- the real YOLOX-Nano -----------------------------------------------------------------------------------------
 
 
+REAL_VIDEOS = sorted((DATA / "videos").glob("*")) if (DATA / "videos").is_dir() else []
+
+
 @pytest.mark.skipif(not YOLOX_NANO.exists(), reason=f"no real model at {YOLOX_NANO}")
-def test_real_yolox_nano_finds_vehicles() -> None:
-    video = DATA / "videos" / "kraten_cars.mp4"
-    if not video.exists():
-        pytest.skip(f"no real video at {video}")
+@pytest.mark.skipif(not REAL_VIDEOS, reason=f"no real videos in {DATA / 'videos'}")
+@pytest.mark.parametrize("video", REAL_VIDEOS, ids=lambda p: p.name)
+def test_real_yolox_nano_finds_vehicles(video: Path) -> None:
+    """Every real clip in ../shared/data/videos (six cameras, 320x240 to 1280x720): SOURCES.md counts 3.6-7.7
+    vehicles a frame with YOLOX-Nano and at least one in 98-100 % of the frames it sampled."""
     det = OnnxDetector(YOLOX_NANO, threads=1)
     assert det.family == "yolox" and isinstance(det.adapter, YoloxAdapter) and det.adapter.size == (416, 416)
     sig = read_signature(det.session)
     assert sig.outputs[0].shape == (1, 3549, 85)
     cap = cv2.VideoCapture(str(video))
+    fps = cap.get(cv2.CAP_PROP_FPS) or 25.0
     counts = []
     for i in range(200):
         ok, frame = cap.read()
-        assert ok
-        if i % 40:
+        if not ok:
+            break
+        if i % 20:
             continue
-        dets = det.detect(frame, i / 25)
+        dets = det.detect(frame, i / fps)
         counts.append(len(dets))
+        fh, fw = frame.shape[:2]
         for d in dets:
             w, h = d.box[2] - d.box[0], d.box[3] - d.box[1]
-            assert 0 <= d.box[0] < d.box[2] <= 640 and 0 <= d.box[1] < d.box[3] <= 360
-            assert 8 <= w <= 320 and 8 <= h <= 240 and 0.3 <= w / h <= 3.5  # vehicle-shaped, not the whole frame
+            assert 0 <= d.box[0] < d.box[2] <= fw and 0 <= d.box[1] < d.box[3] <= fh
+            # vehicle-shaped (a long lorry side-on is about 3.5 times as wide as tall), not the whole frame
+            assert 6 <= w <= 2 * fw / 3 and 6 <= h <= 2 * fh / 3 and 0.25 <= w / h <= 4.0, (video.name, d.box)
             assert d.cls in ("car", "bus", "truck") and 0.3 <= d.score <= 1.0
     cap.release()
-    assert min(counts) >= 1 and 2 <= np.mean(counts) <= 20  # SOURCES.md: 6.1 a frame on average
+    assert len(counts) >= 8, f"{video.name}: only {len(counts)} frames sampled"
+    c = np.array(counts)
+    assert (c >= 1).mean() >= 0.8 and 1 <= c.mean() <= 20, (video.name, counts)

@@ -76,6 +76,8 @@
     return e;
   }
   const num = (v, d = 1) => (typeof v === "number" && Number.isFinite(v) ? v.toFixed(d) : "–");
+  // A track's first fixes give a guess, not a measurement, of its speed (speed_settled false): shown as such.
+  const speedText = (v) => (v.speed_settled === false ? "…" : num(v.speed_kmh, 0));
   const pad2 = (n) => String(n).padStart(2, "0");
   function clockTime(ms) {
     const d = new Date(ms);
@@ -604,7 +606,11 @@
           { "data-vehicle": v.id, class: g && g.d < CLOSE_GAP_M ? "close" : null },
           el("td", { text: String(v.id) }),
           el("td", { text: cls(v) }),
-          el("td", { class: "n", text: num(v.speed_kmh, 0) }),
+          el("td", {
+            class: "n",
+            text: speedText(v),
+            title: v.speed_settled === false ? "settling: the track's first fixes" : null,
+          }),
           el("td", { class: "n", text: num(v.x_m, 1) }),
           el("td", { class: "n", text: num(v.y_m, 1) }),
           el("td", { class: "n", text: g ? `${num(g.d, 1)} m to ${g.other}` : "–" }),
@@ -770,7 +776,7 @@
       ctx.lineWidth = 1;
       const top = Y(Math.max(...v.footprint_m.map((p) => p[1])));
       ctx.font = "bold 12px system-ui, sans-serif";
-      const text = `#${v.id} ${num(v.speed_kmh, 0)} km/h`;
+      const text = `#${v.id} ${speedText(v)} km/h`;
       const w = ctx.measureText(text).width;
       const box = { x: X(v.x_m) - w / 2, y: top - 18, w, h: 14 };
       for (let k = 0; k < 4 && labels.some((o) => box.x < o.x + o.w && o.x < box.x + box.w && box.y < o.y + o.h && o.y < box.y + box.h); k++) {
