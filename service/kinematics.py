@@ -441,6 +441,28 @@ def _kf_step(
     return xn, Pn, xp, Pp, loglik, d2_raw
 
 
+def _linear_update(
+    x: np.ndarray, P: np.ndarray, H: np.ndarray, z: np.ndarray, R: np.ndarray, gate_chi2: float
+) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+    """Kalman update (N,S) / (N,S,S) with a 2-vector measurement z (N,2) = H x + noise R (N,2,2), H (2,S),
+    gated like `_kf_step` (R inflated to put an outlier on the gate).  Returns x, P, log-likelihoods (N,)."""
+    y = z - x @ H.T
+    PHt = P @ H.T  # (N, S, 2)
+    S = H @ PHt + R
+    Si, det = _inv2(S, with_det=True)
+    d2 = np.einsum("ni,nij,nj->n", y, Si, y)
+    if math.isfinite(gate_chi2):
+        scale = np.maximum(1.0, d2 / gate_chi2)
+        if (scale > 1.0).any():
+            S = H @ PHt + R * scale[:, None, None]
+            Si, det = _inv2(S, with_det=True)
+            d2 = np.einsum("ni,nij,nj->n", y, Si, y)
+    K = PHt @ Si
+    xn = x + np.einsum("nij,nj->ni", K, y)
+    Pn = _sym(P - K @ S @ np.swapaxes(K, -1, -2))
+    return xn, Pn, -0.5 * (d2 + np.log(det)) - _LOG_2PI
+
+
 def _stop_times(x: np.ndarray) -> np.ndarray:
     """When each constant-acceleration state x (..., 6) brakes to rest: inf unless it decelerates.
 
@@ -632,6 +654,62 @@ class RoadKinematics:
             self._travel[so] = tr * np.minimum(1.0, cap / np.maximum(length, 1e-12))[:, None]
         self._last_ids = ids_a
         return self._state(slots, ids_a)
+
+    def update_shift(self, ids: np.ndarray | Sequence[int], shift: np.ndarray, cov: np.ndarray, span_s: float) -> None:
+        """Add how far vehicles ``ids`` (N,) moved on the road over the last ``span_s`` seconds up to their
+        latest fix: ``shift`` (N,2) m with covariances ``cov`` (N,2,2) m² (`service.appearance_motion`).
+
+        A measurement of the mean velocity over that interval, i.e. of the velocity at its middle: for the
+        Kalman models ``v - a span/2`` (the acceleration's share where the state has one).  Gated as the
+        fixes are (Huber-like beyond ``gate_chi2``); the IMM updates both modes and their probabilities.
+        Vehicles must have had their fix at the clock's time (`update` first, in the same frame); the
+        ``smooth`` model takes no such measurement (ignored).
+        """
+        ids_a = self._check_ids(ids)
+        d = np.asarray(shift, dtype=float).reshape(-1, 2)
+        R = np.asarray(cov, dtype=float).reshape(-1, 2, 2)
+        span = float(span_s)
+        if d.shape[0] != ids_a.size or R.shape[0] != ids_a.size:
+            raise ValueError(
+                f"RoadKinematics.update_shift: expected shift (N, 2) and cov (N, 2, 2) for N = {ids_a.size} ids, "
+                f"got {d.shape} and {R.shape}"
+            )
+        if not (np.isfinite(d).all() and np.isfinite(R).all() and span > 0 and math.isfinite(span)):
+            raise ValueError("RoadKinematics.update_shift: shifts, covariances and span_s must be finite, span_s > 0")
+        if ids_a.size == 0 or self.config.model == "smooth":
+            return
+        slots = self._lookup(ids_a)
+        if self._t_now is None or np.any(self._t[slots] != self._t_now):
+            raise ValueError(
+                "RoadKinematics.update_shift: every vehicle needs its fix at the clock's time first (`update`)"
+            )
+        v = d / span
+        Rv = _sym(R) / span**2
+        H = np.zeros((2, self._S if not self._imm else 6))
+        H[0, 2] = H[1, 3] = 1.0
+        if H.shape[1] == 6:
+            H[0, 4] = H[1, 5] = -0.5 * span
+        gate = self.config.gate_chi2
+        if self._imm:
+            n = slots.size
+            X = self._xm[slots].reshape(2 * n, 6)
+            P = self._Pm[slots].reshape(2 * n, 6, 6)
+            X, P, ll = _linear_update(X, P, H, np.repeat(v, 2, axis=0), np.repeat(Rv, 2, axis=0), gate)
+            X, P = X.reshape(n, 2, 6), P.reshape(n, 2, 6, 6)
+            L = ll.reshape(n, 2)
+            L = np.exp(L - L.max(axis=1, keepdims=True))
+            mu = self._mu[slots] * L
+            mu /= mu.sum(axis=1, keepdims=True)
+            mu = np.minimum(np.maximum(mu, 1e-6), 1.0)
+            mu /= mu.sum(axis=1, keepdims=True)
+            x = np.einsum("nj,njs->ns", mu, X)
+            dx = X - x[:, None, :]
+            Pm = np.einsum("nj,njst->nst", mu, P + dx[..., :, None] * dx[..., None, :])
+            self._xm[slots], self._Pm[slots], self._mu[slots] = X, P, mu
+            self._x[slots], self._P[slots] = x, _sym(Pm)
+        else:
+            X, P, _ = _linear_update(self._x[slots], self._P[slots], H, v, Rv, gate)
+            self._x[slots], self._P[slots] = X, P
 
     def advance(self, t: float) -> None:
         """Move the clock on to ``t`` s without fixes: a frame in which no vehicle was measured.

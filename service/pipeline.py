@@ -11,6 +11,13 @@ from dataclasses import dataclass, field
 import numpy as np
 from scipy.optimize import linear_sum_assignment
 
+from service.appearance_motion import (
+    AppearanceConfig,
+    alignment_image,
+    box_surface_points,
+    road_shifts,
+    silhouette_samples,
+)
 from service.box3d import Box3D, boxes3d_from_contours, road_corners_m
 from service.calibration import Calibration
 from service.danger import FrameMeasures
@@ -47,7 +54,7 @@ SETTLED_FIXES = 6
 # constant-velocity prediction, pass through the other (4.5 m bodies closing at 20 m/s overlap for
 # under half a second).  0.75 s closes the widest gap where a warning still has time to act.
 DANGER_HORIZONS = (0.12, 0.24, 0.5, 0.75, 1.0, 1.5, 2.0)
-STAGES = ("detect", "track", "box3d", "kinematics", "danger")
+STAGES = ("detect", "track", "box3d", "kinematics", "motion", "danger")
 
 
 @dataclass
@@ -61,6 +68,10 @@ class PipelineConfig:
     filters: FilterConfig | None = None
     horizons: tuple[float, ...] = DANGER_HORIZONS
     max_box_residual_px: float = 12.0  # a contour a box explains worse than this is not measured
+    # Each vehicle measured whole in two frames in a row also gives how far it moved between them, from
+    # its appearance (`service.appearance_motion`): a velocity measurement for the kinematics tens of
+    # times more precise than the difference of two fixes.  None: fixes only.
+    appearance: AppearanceConfig | None = field(default_factory=AppearanceConfig)
     # Footprint noise in image pixels (box fit on a motion contour); turned into metres per
     # vehicle with the local metres-per-pixel, so far-away vehicles count for less.
     measurement_px: float = 1.5
@@ -213,6 +224,11 @@ class VehicleRecord:
     course: int = 0
     run: int = 0
     run_since: float = 0.0
+    whole: bool = False  # measured this frame from its whole outline (its 3D box fitted to it)
+    outline: np.ndarray | None = None  # that outline (K,2), image pixels
+    # Pixels of its silhouette in the last frame it was measured whole (N,2), their points on its box
+    # (N,3) m, that fix's road centre and time: what the next frame's appearance shift starts from.
+    appearance: tuple[np.ndarray, np.ndarray, np.ndarray, float] | None = None
 
 
 @dataclass
@@ -252,6 +268,11 @@ class CameraPipeline:
         self._frame_size: tuple[int, int] | None = None
         # The known vehicles' centres predicted to this frame's time, by id: (index, mean, cov).
         self._now: tuple[dict[int, int], np.ndarray, np.ndarray] | None = None
+        # The appearance shift's images: this frame (made when first needed) and the last frame's, with its time.
+        self._frame: np.ndarray | None = None
+        self._image: np.ndarray | None = None
+        self._image_prev: tuple[float, np.ndarray] | None = None
+        self._motion_ms = 0.0
 
     def process(self, frame: np.ndarray, t: float, frame_idx: int) -> FrameResult:
         timing: dict[str, float] = {}
@@ -266,6 +287,7 @@ class CameraPipeline:
         h, w = frame.shape[:2]
         self._frame_size = (w, h)
         self._now = None  # (the kinematics move on each frame)
+        self._frame, self._image, self._motion_ms = frame, None, 0.0
         dets = self.detector.detect(frame, t)
         dets, fully_visible = filter_detections(dets, (w, h), self.config.roi, self.config.filters)
         dets, fully_visible, parts = self._split_merged(dets, fully_visible, t)
@@ -278,6 +300,11 @@ class CameraPipeline:
         lap("box3d")
         batch = self._kinematics(tracks, measured, t)
         lap("kinematics")
+        timing["kinematics"] -= self._motion_ms
+        timing["motion"] = self._motion_ms
+        if self.config.appearance is not None:
+            self._image_prev = (t, self._image) if self._image is not None else None
+        self._frame = self._image = None
         measures = self.events.analyzer.update(frame_idx, t, batch)
         alerts = self.events.step(frame_idx, t, batch, measures)
         lap("danger")
@@ -455,7 +482,7 @@ class CameraPipeline:
         """
         todo = [tr for tr in _matched(tracks, parts) if tr.contour is not None and fully_visible[tr.extra["det_index"]]]
         for rec in self.records.values():
-            rec.measured = rec.cut = False
+            rec.measured = rec.cut = rec.whole = False
         if not todo:
             return {}
         boxes, _ = boxes3d_from_contours([tr.contour for tr in todo], self.cal)
@@ -484,7 +511,8 @@ class CameraPipeline:
                 continue
             rec.footprint_rel = fp - centre
             rec.box3d = b
-            rec.measured = True
+            rec.measured = rec.whole = True
+            rec.outline = tr.contour
             out[tr.id] = (centre, sd)
         return out
 
@@ -540,6 +568,7 @@ class CameraPipeline:
             rec = self.records[new] = self.records.pop(old)
             rec.dims, rec.size_rejects = [], 0  # the size it learnt was the other vehicle's
             rec.course = rec.run = 0  # ... and so was the course
+            rec.appearance = None  # ... and its last appearance
             self.kinematics.forget([old])
             for t_h, xy_h, noise_h in held:  # the new vehicle's course starts with its held fixes
                 self._update_kinematics(np.array([new]), t_h, xy_h[None], [noise_h])
@@ -550,6 +579,7 @@ class CameraPipeline:
             ids = np.fromiter(measured, dtype=np.int64, count=len(measured))
             xy = np.stack([measured[i][0] for i in ids.tolist()])
             self._update_kinematics(ids, t, xy, [measured[i][1] for i in ids.tolist()])
+            self._appearance_shifts(ids, xy, t)
             if self.config.reverse_window_s > 0:
                 since = t - self.config.reverse_window_s
                 for i, (c, noise) in measured.items():
@@ -575,6 +605,45 @@ class CameraPipeline:
             self.kinematics, report, rel, classes, self.horizons, min_obs=self.config.min_report_obs
         )
         return self._seen_where_estimated(batch, tracks, measured)
+
+    def _appearance_shifts(self, ids: np.ndarray, xy: np.ndarray, t: float) -> None:
+        """Vehicles ``ids`` just fixed at ``xy`` (N,2): how far those measured whole last frame too moved
+        since, from their appearance (`service.appearance_motion`), into the kinematics; then the samples
+        of those measured whole now, for the next frame."""
+        cfg = self.config.appearance
+        if cfg is None or self._frame is None:
+            return
+        t0 = time.perf_counter()
+        prev = self._image_prev
+        recs = [self.records[i] for i in ids.tolist()]
+        use = [
+            k
+            for k, rec in enumerate(recs)
+            if prev is not None and rec.appearance is not None and rec.appearance[3] == prev[0]
+        ]
+        if use or any(rec.whole for rec in recs):
+            self._image = alignment_image(self._frame, cfg.blur_sigma_px)
+        if use:
+            pts = np.concatenate([recs[k].appearance[0] for k in use])
+            pts_m = np.concatenate([recs[k].appearance[1] for k in use])
+            owner = np.repeat(np.arange(len(use)), [len(recs[k].appearance[0]) for k in use])
+            start = np.stack([xy[k] - recs[k].appearance[2] for k in use])
+            shift, cov, ok = road_shifts(self.cal, prev[1], self._image, pts, pts_m, owner, start, cfg)
+            if ok.any():
+                sel = np.asarray(use)[ok]
+                floor = np.eye(2) * cfg.floor_m**2
+                self.kinematics.update_shift(ids[sel], shift[ok], cov[ok] + floor, t - prev[0])
+        size = self._frame_size or (self._frame.shape[1], self._frame.shape[0])
+        for k, rec in enumerate(recs):
+            rec.appearance = None
+            if not rec.whole or rec.outline is None or rec.box3d is None:
+                continue
+            px = silhouette_samples(rec.outline, cfg.max_points, size, cfg.erode_px)
+            pts_m = box_surface_points(self.cal, road_corners_m(self.cal, rec.box3d.bounds[None])[0], px)
+            keep = np.all(np.isfinite(pts_m), axis=1)
+            if keep.sum() >= cfg.min_points:
+                rec.appearance = (px[keep], pts_m[keep], xy[k].copy(), t)
+        self._motion_ms += (time.perf_counter() - t0) * 1e3
 
     def _relink(self, tracks: list[Track], measured: dict[int, tuple[np.ndarray, np.ndarray]], t: float) -> None:
         """New tracks that continue a lost vehicle's course take its id (`relink_*`): in the tracker,
