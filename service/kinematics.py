@@ -660,8 +660,8 @@ class RoadKinematics:
         latest fix: ``shift`` (N,2) m with covariances ``cov`` (N,2,2) m² (`service.appearance_motion`).
 
         A measurement of the mean velocity over that interval, i.e. of the velocity at its middle: for the
-        Kalman models ``v - a span/2`` (the acceleration's share where the state has one).  One beyond
-        ``gate_chi2`` of the state's prediction is left out; the IMM updates both modes and their probabilities.
+        Kalman models ``v - a span/2`` (the acceleration's share where the state has one).  Gated as the
+        fixes are (Huber-like beyond ``gate_chi2``); the IMM updates both modes and their probabilities.
         Vehicles must have had their fix at the clock's time (`update` first, in the same frame); the
         ``smooth`` model takes no such measurement (ignored).
         """
@@ -690,17 +690,6 @@ class RoadKinematics:
         if H.shape[1] == 6:
             H[0, 4] = H[1, 5] = -0.5 * span
         gate = self.config.gate_chi2
-        # A shift far outside what the vehicle's state allows is not its motion (the silhouette held another
-        # vehicle too, or part of the background): unlike a fix, it is left out, not down-weighted, for it is
-        # precise, and even a bounded pull each frame would drag the velocity onto the wrong motion.
-        y = v - self._x[slots] @ H.T
-        S = H @ self._P[slots] @ H.T + Rv
-        d2 = np.einsum("ni,nij,nj->n", y, _inv2(S), y)
-        keep = d2 <= gate
-        if not keep.all():
-            slots, v, Rv = slots[keep], v[keep], Rv[keep]
-            if slots.size == 0:
-                return
         if self._imm:
             n = slots.size
             X = self._xm[slots].reshape(2 * n, 6)
