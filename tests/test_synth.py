@@ -340,10 +340,10 @@ def test_holdout_suite_is_other_cameras_and_seeds_of_every_scene_type() -> None:
 def test_holdout_is_rendered_on_request(tmp_path: Path) -> None:
     from service.synth.suite import render_suite
 
-    rows = render_suite(tmp_path, only=["steady_polewide"], width=160, height=90, progress=False, holdout=True)
-    assert [r["name"] for r in rows] == ["steady_polewide"]
-    assert rows[0]["camera_params"] == HOLDOUT_CAMERAS["pole_wide_right"]
-    assert (tmp_path / "steady_polewide" / "truth.json").exists()
+    rows = render_suite(tmp_path, only=["steady_poleleft"], width=160, height=90, progress=False, holdout=True)
+    assert [r["name"] for r in rows] == ["steady_poleleft"]
+    assert rows[0]["camera_params"] == HOLDOUT_CAMERAS["pole_left"]
+    assert (tmp_path / "steady_poleleft" / "truth.json").exists()
     with pytest.raises(ValueError, match="unknown suite scene"):
         render_suite(tmp_path, only=["steady_gantry"], holdout=True)  # a development scene is not held out
 

@@ -71,7 +71,7 @@ SUITE: tuple[SuiteEntry, ...] = (
 # The held-out suite: the same six scene types on cameras and seeds that no development decision has
 # seen (crashcast's defaults were chosen on SUITE).  Its figures say how the method carries over to
 # cameras it was not tuned on; run it rarely and never tune against it, or it stops saying that.
-# This is the eighth one (2026-12-18).  The first (seeds 101-112, on an overpass 6 degrees off the road's
+# This is the ninth one (2026-12-18).  The first (seeds 101-112, on an overpass 6 degrees off the road's
 # axis, a 5.5 m pole, an 18 m tower with a 38 degree lens and an oblique 11 m mast) was used to choose the
 # motion detector's `inset_px`; the second (seeds 201-212, on a 12.5 m gantry at -20 degrees, an 8 m pole at
 # 28 degrees with a 76 degree lens, a 10.5 m bridge looking back and a 16.5 m mast at -38 degrees) showed
@@ -90,13 +90,16 @@ SUITE: tuple[SuiteEntry, ...] = (
 # looked at for what the merged-blob side owners changed on it; the seventh (seeds 701-712, on a 9.5 m
 # overpass at 17 degrees with a 62 degree lens, a 10 m pole at -35 degrees, a 10.8 m bridge looking back with
 # a 50 degree lens and a 16 m tower at 6 degrees with a 46 degree lens) measured the side owners and was then
-# looked at for the id switches they added.  None of them holds anything out any more;
-# their seeds are retired.
+# looked at for the id switches they added; the eighth (seeds 801-812, on a 13.5 m gantry at 21 degrees with a
+# 56 degree lens, a 6.2 m pole at -28 degrees with a 74 degree lens, a 9.8 m bridge looking back with a 60
+# degree lens and a 12.8 m mast at 28 degrees with a 50 degree lens) measured the per-car settled speeds and
+# then the appearance shift, whose aggregate figures (two stopped vehicles fewer) decided a gate for it.
+# None of them holds anything out any more; their seeds are retired.
 HOLDOUT_CAMERAS: dict[str, dict] = {
-    "gantry_high_left": {"height_m": 13.5, "pitch_deg": 19.0, "yaw_deg": 21.0, "roll_deg": -1.1, "fov_deg": 56.0},
-    "pole_wide_right": {"height_m": 6.2, "pitch_deg": 9.0, "yaw_deg": -28.0, "roll_deg": 1.8, "fov_deg": 74.0},
-    "bridge_back_wide": {"height_m": 9.8, "pitch_deg": 15.0, "yaw_deg": 158.0, "roll_deg": 0.9, "fov_deg": 60.0},
-    "mast_mid_left": {"height_m": 12.8, "pitch_deg": 22.0, "yaw_deg": 28.0, "roll_deg": -0.6, "fov_deg": 50.0},
+    "gantry_mid_right": {"height_m": 12.0, "pitch_deg": 17.0, "yaw_deg": -23.0, "roll_deg": 0.8, "fov_deg": 54.0},
+    "pole_left": {"height_m": 6.8, "pitch_deg": 10.5, "yaw_deg": 30.0, "roll_deg": -1.4, "fov_deg": 70.0},
+    "bridge_back_tele": {"height_m": 10.2, "pitch_deg": 14.0, "yaw_deg": -161.0, "roll_deg": -0.7, "fov_deg": 46.0},
+    "mast_tall_right": {"height_m": 15.5, "pitch_deg": 24.0, "yaw_deg": -20.0, "roll_deg": 1.2, "fov_deg": 52.0},
 }
 RETIRED_HOLDOUT_SEEDS: tuple[int, ...] = (
     *range(101, 113),
@@ -106,23 +109,24 @@ RETIRED_HOLDOUT_SEEDS: tuple[int, ...] = (
     *range(501, 513),
     *range(601, 613),
     *range(701, 713),
+    *range(801, 813),
 )
 
 _ALL_CAMERAS = {**CAMERAS, **HOLDOUT_CAMERAS}
 
 HOLDOUT: tuple[SuiteEntry, ...] = (
-    SuiteEntry("steady_gantrytall", "steady", "gantry_high_left", 801, 20.0),
-    SuiteEntry("steady_polewide", "steady", "pole_wide_right", 802, 20.0),
-    SuiteEntry("following_mastmid", "following", "mast_mid_left", 803, 20.0),
-    SuiteEntry("rear_end_gantrytall_going", "rear_end", "gantry_high_left", 804, 20.0),
-    SuiteEntry("rear_end_polewide_coming", "rear_end", "pole_wide_right", 805, 20.0, (("event_heading", "coming"),)),
-    SuiteEntry("rear_end_bridgeback_going", "rear_end", "bridge_back_wide", 806, 20.0),
-    SuiteEntry("sideswipe_mastmid_coming", "sideswipe", "mast_mid_left", 807, 20.0, (("event_heading", "coming"),)),
-    SuiteEntry("sideswipe_polewide_going", "sideswipe", "pole_wide_right", 808, 20.0, (("event_heading", "going"),)),
-    SuiteEntry("stopped_bridgeback_coming", "stopped", "bridge_back_wide", 809, 25.0, (("event_heading", "coming"),)),
-    SuiteEntry("stopped_gantrytall_going", "stopped", "gantry_high_left", 810, 25.0),
-    SuiteEntry("lowlight_polewide", "lowlight", "pole_wide_right", 811, 20.0),
-    SuiteEntry("lowlight_bridgeback", "lowlight", "bridge_back_wide", 812, 15.0),
+    SuiteEntry("steady_gantrymid", "steady", "gantry_mid_right", 901, 20.0),
+    SuiteEntry("steady_poleleft", "steady", "pole_left", 902, 20.0),
+    SuiteEntry("following_masttall", "following", "mast_tall_right", 903, 20.0),
+    SuiteEntry("rear_end_gantrymid_going", "rear_end", "gantry_mid_right", 904, 20.0),
+    SuiteEntry("rear_end_poleleft_coming", "rear_end", "pole_left", 905, 20.0, (("event_heading", "coming"),)),
+    SuiteEntry("rear_end_bridgetele_going", "rear_end", "bridge_back_tele", 906, 20.0),
+    SuiteEntry("sideswipe_masttall_coming", "sideswipe", "mast_tall_right", 907, 20.0, (("event_heading", "coming"),)),
+    SuiteEntry("sideswipe_poleleft_going", "sideswipe", "pole_left", 908, 20.0, (("event_heading", "going"),)),
+    SuiteEntry("stopped_bridgetele_coming", "stopped", "bridge_back_tele", 909, 25.0, (("event_heading", "coming"),)),
+    SuiteEntry("stopped_gantrymid_going", "stopped", "gantry_mid_right", 910, 25.0),
+    SuiteEntry("lowlight_poleleft", "lowlight", "pole_left", 911, 20.0),
+    SuiteEntry("lowlight_bridgetele", "lowlight", "bridge_back_tele", 912, 15.0),
 )
 
 
