@@ -75,7 +75,8 @@ def _vehicle_boxes(cal: Calibration, pos: np.ndarray) -> tuple[np.ndarray, list[
 
 
 def per_frame_cost(cal: Calibration, n_vehicles: int, frames: int = 100) -> dict[str, float]:
-    """ms per frame of tracker, kinematics and danger+events with n vehicles in view on 4 lanes.
+    """ms per frame of tracker, kinematics (fixes and appearance shifts) and danger+events with n vehicles
+    in view on 4 lanes.
 
     Steady, dense flow: two lanes each way, 25 m headways (0.9-1.1 s at the lanes' 22-28 m/s: close
     following, with a few tenths of a m/s between the vehicles of a lane, so they neither collide nor
@@ -107,6 +108,8 @@ def per_frame_cost(cal: Calibration, n_vehicles: int, frames: int = 100) -> dict
     horizons = np.asarray(DANGER_HORIZONS)
     rel = np.array([[2.25, 0.9], [-2.25, 0.9], [-2.25, -0.9], [2.25, -0.9]])  # 4.5 x 1.8 m footprint
     cost = np.zeros((total_frames, 3))  # track, kinematics, danger+events
+    prev_ids = np.zeros(0, dtype=np.int64)
+    shift_cov = np.broadcast_to(np.diag([1e-4, 1e-4]), (n_vehicles, 2, 2))
     for f in range(total_frames):
         t = f * dt
         x = x_start + np.mod(headway * slot + speed * t, stretch)
@@ -127,6 +130,13 @@ def per_frame_cost(cal: Calibration, n_vehicles: int, frames: int = 100) -> dict
         meas = det_of >= 0
         if meas.any():
             kin.update(ids[meas], t, pos[det_of[meas]])
+            # As the pipeline adds them: each vehicle's appearance shift since the last frame (its true shift
+            # here, with the centimetre noise of `service.appearance_motion`), for those measured then too.
+            again = meas & np.isin(ids, prev_ids)
+            if again.any():
+                shift = np.column_stack([speed[seen][det_of[again]] * dt, np.zeros(int(again.sum()))])
+                kin.update_shift(ids[again], shift + rng.normal(0.0, 0.01, shift.shape), shift_cov[: again.sum()], dt)
+            prev_ids = ids[meas]
         known = ids[np.isin(ids, kin.ids)]
         # As the pipeline builds it: one state and one prediction call (horizon 0 included).
         batch = batch_from_state(kin, known, np.broadcast_to(rel, (len(known), 4, 2)), ["car"] * len(known), horizons)

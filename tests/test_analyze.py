@@ -53,35 +53,14 @@ def test_outputs_follow_the_formats(rear_end: tuple[Path, Path]) -> None:
         Alert.model_validate_json(line)
     timing = json.loads((out / "timing.json").read_text())
     assert timing["frames"] == len(states) and timing["wall_s"] > 0
-    assert {"decode", "detect", "track", "box3d", "kinematics", "danger"} <= set(timing["ms_per_frame"])
-
-
-def test_a_cars_speed_is_the_median_of_its_settled_measured_frames(rear_end: tuple[Path, Path]) -> None:
-    _, out = rear_end
-    speed_at: dict[tuple[int, int], float] = {}
-    for line in (out / "states.jsonl").read_text().splitlines():
-        st = json.loads(line)
-        for v in st["vehicles"]:
-            speed_at[(v["id"], st["frame"])] = v["speed_kmh"]
-    cars = json.loads((out / "system.json").read_text())["cars"]
-    assert cars
-    skipped = []
-    for car in cars:
-        speeds = [speed_at[(car["id"], f)] for f in car["frames"]]
-        if car["speed_kmh"] is None:
-            continue
-        # The median of the frames from the track's sixth fix on one course (`CarTrack.add`): a suffix
-        # of its measured frames here (its fixes before them were cut by the frame, or re-anchored).
-        k = [k for k in range(len(speeds)) if car["speed_kmh"] == pytest.approx(float(np.median(speeds[k:])), abs=1e-9)]
-        assert k, f"car {car['id']}: {car['speed_kmh']} is no median of its last measured frames"
-        skipped.append(k[0])
-    assert max(skipped) >= SETTLED_FIXES - 1  # the young tracks' first guesses are left out
+    assert {"decode", "detect", "track", "box3d", "kinematics", "motion", "danger"} <= set(timing["ms_per_frame"])
 
 
 def test_states_mark_the_first_guesses_of_young_tracks(rear_end: tuple[Path, Path]) -> None:
     """``speed_settled`` is False while a track has had fewer than six fixes on its course: those speeds are
     the filter's first guesses, far worse than the rest (a dashboard shows them as such), and system.json's
-    speed of a car is the median of exactly its settled measured frames."""
+    speed of a car is the median of exactly its settled measured frames (not always a suffix of them: a track
+    whose position jumped back onto its vehicle starts a new course)."""
     scene, out = rear_end
     truth = load_truth(scene)
     at = {(v.id, f): k for v in truth.vehicles for k, f in enumerate(v.frame)}
@@ -103,11 +82,14 @@ def test_states_mark_the_first_guesses_of_young_tracks(rear_end: tuple[Path, Pat
                 err[e["speed_settled"]].append(abs(e["speed_kmh"] - v.speed_kmh[at[v.id, st["frame"]]]))
     assert len(err[False]) >= 10 and len(err[True]) >= 500, {k: len(x) for k, x in err.items()}
     assert np.median(err[False]) > 2 * np.median(err[True]), (np.median(err[False]), np.median(err[True]))
+    left_out = []
     for car in json.loads((out / "system.json").read_text())["cars"]:
         settled = [
             state_of[(car["id"], f)]["speed_kmh"] for f in car["frames"] if state_of[(car["id"], f)]["speed_settled"]
         ]
         assert car["speed_kmh"] == (pytest.approx(float(np.median(settled)), abs=1e-9) if settled else None), car["id"]
+        left_out.append(len(car["frames"]) - len(settled))
+    assert max(left_out) >= SETTLED_FIXES - 1  # the young tracks' first guesses are left out
 
 
 def test_a_young_tracks_first_speeds_are_left_out() -> None:
