@@ -8,8 +8,10 @@ frame lies on the face of the fitted box its ray enters first, so it has a 3D po
 by (dx, dy) on the road moves every such point, and the later frame must show the same brightness
 where the moved points project.  Gauss-Newton on that photometric error (Lucas-Kanade with the box
 as the motion model, all vehicles in one batch) measures the shift from hundreds of pixels at once:
-on those cars 0.009 m mean error, on cars 90-120 m away 0.03 m against 0.7 m (`bench/...` offline,
-README "Speed from appearance").
+on lone cars 30-90 m away 0.007-0.011 m mean error a frame, on cars 90-120 m away 0.047 m against 0.7 m
+(README, "Speed from appearance"; `tests/test_appearance_motion.py`).  Against the fitted box, whose
+outline reaches past the body, the shifts come out 0.5-0.9 % short (against the true box, 0.0 % within
+60 m); a calibration's error above the road adds its own.
 
 Pixels the box explains wrongly (background inside the silhouette, a neighbour's edge, a reflection)
 are down-weighted by Huber weights on their residuals; a shift that did not converge, or that explains the
