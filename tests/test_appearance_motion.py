@@ -22,6 +22,7 @@ from service.kinematics import RoadKinematics
 from service.synth.render import render_scene
 from service.synth.scenes import make_scene
 from service.synth.truth import load_truth
+from service.video import frames
 
 
 @pytest.fixture(scope="module")
@@ -32,15 +33,8 @@ def steady(tmp_path_factory: pytest.TempPathFactory) -> Path:
 
 
 def _frames(scene: Path) -> list[np.ndarray]:
-    cap = cv2.VideoCapture(str(scene / "video.mp4"))
-    out = []
-    while True:
-        ok, frame = cap.read()
-        if not ok:
-            break
-        out.append(frame)
-    cap.release()
-    return out
+    _, it = frames(scene / "video.mp4")
+    return [frame for _, _, frame, *_ in it]
 
 
 def _overlapped(truth, v, f: int) -> bool:  # noqa: ANN001
