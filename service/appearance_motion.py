@@ -17,20 +17,21 @@ Pixels the box explains wrongly (background inside the silhouette, a neighbour's
 are down-weighted by Huber weights on their residuals; a shift that did not converge, or that explains the
 pixels worse than its start, is not returned.  The shift's covariance is the
 Gauss-Newton one scaled by the residual variance and by the number of pixels one independent error
-spans (the blur and the codec's blocks correlate neighbours).
+spans (the blur and the codec's blocks correlate neighbours), plus a floor (`floor_m`).
 
 Everything here is numpy over arrays of pixels; images are single-channel float32 (`alignment_image`).
 """
 
 from __future__ import annotations
 
+import weakref
 from dataclasses import dataclass
 
 import cv2
 import numpy as np
 
 from service.calibration import Calibration
-from service.geometry import road_to_image
+from service.geometry import rays, road_to_image
 
 __all__ = [
     "AppearanceConfig",
@@ -53,8 +54,21 @@ class AppearanceConfig:
     huber_k: float = 1.5  # residuals beyond this many robust sigmas weigh less
     pixels_per_error: float = 25.0  # neighbouring pixels share their errors (blur, 8x8 codec blocks)
     max_step_m: float = 3.0  # a shift further than this from its start is no convergence
-    floor_m: float = 0.005  # added to every shift's std: what the Gauss-Newton covariance misses near the camera
+    floor_m: float = 0.005  # std added (in quadrature) to every shift's: what Gauss-Newton's misses near the camera
     converged_m: float = 1e-3
+
+    def __post_init__(self) -> None:
+        if not (self.blur_sigma_px >= 0 and self.huber_k > 0 and self.pixels_per_error > 0 and self.floor_m >= 0):
+            raise ValueError(
+                "AppearanceConfig: blur_sigma_px and floor_m must be >= 0, huber_k and pixels_per_error > 0"
+            )
+        if not (1 <= self.min_points <= self.max_points and self.iterations >= 1 and self.erode_px >= 0):
+            raise ValueError(
+                "AppearanceConfig: expected 1 <= min_points <= max_points, iterations >= 1 and erode_px >= 0, got "
+                f"{self.min_points}, {self.max_points}, {self.iterations}, {self.erode_px}"
+            )
+        if not (self.max_step_m > 0 and self.converged_m > 0):
+            raise ValueError("AppearanceConfig: max_step_m and converged_m must be > 0")
 
 
 def alignment_image(frame: np.ndarray, sigma_px: float) -> np.ndarray:
@@ -89,21 +103,34 @@ def silhouette_samples(
     return pts[inside]
 
 
+_CAMERAS: weakref.WeakKeyDictionary[Calibration, tuple[np.ndarray, np.ndarray]] = weakref.WeakKeyDictionary()
+
+
 def _camera(cal: Calibration) -> tuple[np.ndarray, np.ndarray]:
-    """(road-from-camera direction matrix (3,3), camera centre in road metres (3,))."""
-    m = np.stack([cal.e_u, cal.e_v, cal.up]) / cal.metres_per_unit  # road axis -> camera vector, per metre
-    inv = np.linalg.inv(m.T)
-    return inv, -inv @ (-cal.offset * cal.normal)
+    """(road-from-camera direction matrix (3,3), camera centre in road metres (3,)), built once a calibration
+    (it is frozen)."""
+    got = _CAMERAS.get(cal)
+    if got is None:
+        m = np.stack([cal.e_u, cal.e_v, cal.up]) / cal.metres_per_unit  # road axis -> camera vector, per metre
+        inv = np.linalg.inv(m.T)
+        got = _CAMERAS[cal] = (inv, -inv @ (-cal.offset * cal.normal))
+    return got
 
 
-def box_surface_points(cal: Calibration, corners_m: np.ndarray, pts: np.ndarray) -> np.ndarray:
-    """Road points (N,3) m where the rays of image points ``pts`` (N,2) enter the road-aligned box with
-    corners ``corners_m`` (8,3) (the visible face of a convex box); NaN where a ray misses it."""
+def box_surface_points(
+    cal: Calibration, corners_m: np.ndarray, pts: np.ndarray, owner: np.ndarray | None = None
+) -> np.ndarray:
+    """Road points (N,3) m where the rays of image points ``pts`` (N,2) enter road-aligned boxes (the visible
+    face of a convex box); NaN where a ray misses its box.  ``corners_m``: one box's corners (8,3), or K
+    boxes' (K,8,3) with ``owner`` (N,) the box of each point."""
     inv, centre = _camera(cal)
     p = np.asarray(pts, dtype=np.float64).reshape(-1, 2)
-    d_cam = np.column_stack([(p[:, 0] - cal.pp[0]) / cal.focal, (p[:, 1] - cal.pp[1]) / cal.focal, np.ones(len(p))])
-    d = d_cam @ inv.T
-    lo, hi = corners_m.min(axis=0), corners_m.max(axis=0)
+    d = (rays(cal, p) / cal.focal) @ inv.T  # (p - pp) / f, 1: the rays in road components
+    c = np.asarray(corners_m, dtype=np.float64)
+    lo, hi = c.min(axis=-2), c.max(axis=-2)
+    if c.ndim == 3:
+        own = np.zeros(len(p), dtype=np.int64) if owner is None else np.asarray(owner, dtype=np.int64)
+        lo, hi = lo[own], hi[own]
     with np.errstate(divide="ignore", invalid="ignore"):
         t1, t2 = (lo - centre) / d, (hi - centre) / d
         enter = np.nanmax(np.minimum(t1, t2), axis=1)
@@ -147,6 +174,13 @@ def road_shifts(
     owner = np.asarray(owner, dtype=np.int64)
     counts = np.bincount(owner, minlength=k)
     ref = _sample(before, pts)
+
+    def project(shift: np.ndarray) -> np.ndarray:
+        """Image points (N,2) of the box points moved by each vehicle's road shift (K,2)."""
+        x = points_m.copy()
+        x[:, :2] += shift[owner]
+        return road_to_image(cal, x)
+
     eps = 0.01
     # d(image)/d(road shift) of each point, at the start: the shift is a small part of the distance.
     x0 = points_m.copy()
@@ -160,9 +194,7 @@ def road_shifts(
     step = np.full(k, np.inf)
     err0 = None
     for it in range(cfg.iterations):
-        x = points_m.copy()
-        x[:, :2] += t[owner]
-        p = road_to_image(cal, x)
+        p = project(t)
         cur = _sample(after, p)
         gx = 0.5 * (_sample(after, p + [1.0, 0.0]) - _sample(after, p - [1.0, 0.0]))
         gy = 0.5 * (_sample(after, p + [0.0, 1.0]) - _sample(after, p - [0.0, 1.0]))
@@ -190,9 +222,7 @@ def road_shifts(
         step = np.hypot(dt[:, 0], dt[:, 1])
         if (step[good] < cfg.converged_m).all():
             break
-    x = points_m.copy()
-    x[:, :2] += t[owner]
-    r = _sample(after, road_to_image(cal, x)) - ref
+    r = _sample(after, project(t)) - ref
     err = np.bincount(owner, weights=r * r, minlength=k)
     var = err / np.maximum(counts - 2, 1)
     moved = np.hypot(*(t - start).T)
@@ -205,6 +235,6 @@ def road_shifts(
         & np.all(np.isfinite(t), axis=1)
     )
     hi = np.where(ok[:, None, None], h, np.eye(2))
-    cov = np.linalg.inv(hi) * (var * cfg.pixels_per_error)[:, None, None]
+    cov = np.linalg.inv(hi) * (var * cfg.pixels_per_error)[:, None, None] + np.eye(2) * cfg.floor_m**2
     cov[~ok] = np.nan
     return t, cov, ok

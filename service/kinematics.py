@@ -423,22 +423,43 @@ def _kf_step(
     xp = np.einsum("nij,nj->ni", F, x)
     Pp = _sym(F @ P @ np.swapaxes(F, -1, -2) + Q if FPFQ is None else FPFQ)
     y = z - xp[:, :2]
-    S = Pp[:, :2, :2] + R
+    S, Si, det, d2, d2_raw = _gated_innovation(Pp[:, :2, :2], R, y, gate_chi2)
+    K = Pp[:, :, :2] @ Si
+    xn = xp + np.einsum("nij,nj->ni", K, y)
+    Pn = _sym(Pp - K @ S @ np.swapaxes(K, -1, -2))
+    loglik = -0.5 * (d2 + np.log(det)) - _LOG_2PI
+    return xn, Pn, xp, Pp, loglik, d2_raw
+
+
+def _gated_innovation(
+    hph: np.ndarray, R: np.ndarray, y: np.ndarray, gate_chi2: float
+) -> tuple[np.ndarray, np.ndarray, np.ndarray, np.ndarray, np.ndarray]:
+    """Innovation covariance S = ``hph`` + R (N,2,2) of innovations y (N,2), its inverse, determinant and the
+    squared Mahalanobis distance, after gating, and before it.  Beyond ``gate_chi2`` R is inflated so that
+    the outlier sits on the gate: a Huber-like bounded influence."""
+    S = hph + R
     Si, det = _inv2(S, with_det=True)
     d2 = np.einsum("ni,nij,nj->n", y, Si, y)
     d2_raw = d2
     if math.isfinite(gate_chi2):
         scale = np.maximum(1.0, d2 / gate_chi2)
         if (scale > 1.0).any():
-            # Inflate R so that the outlier sits on the gate: a Huber-like bounded influence.
-            S = Pp[:, :2, :2] + R * scale[:, None, None]
+            S = hph + R * scale[:, None, None]
             Si, det = _inv2(S, with_det=True)
             d2 = np.einsum("ni,nij,nj->n", y, Si, y)
-    K = Pp[:, :, :2] @ Si
-    xn = xp + np.einsum("nij,nj->ni", K, y)
-    Pn = _sym(Pp - K @ S @ np.swapaxes(K, -1, -2))
-    loglik = -0.5 * (d2 + np.log(det)) - _LOG_2PI
-    return xn, Pn, xp, Pp, loglik, d2_raw
+    return S, Si, det, d2, d2_raw
+
+
+def _mode_probabilities(prior: np.ndarray, loglik: np.ndarray) -> np.ndarray:
+    """IMM mode probabilities (n,2) from the predicted ones ``prior`` (n,2) and each mode's measurement
+    log-likelihood (n,2).  Max, sums and clip over the two modes as elementwise operations on the columns:
+    the same numbers (a sum of two is one addition) without the reductions' per-call cost."""
+    L = np.exp(loglik - np.maximum(loglik[:, :1], loglik[:, 1:]))
+    mu = prior * L
+    mu /= mu[:, :1] + mu[:, 1:]
+    mu = np.minimum(np.maximum(mu, 1e-6), 1.0)  # never lose a mode entirely
+    mu /= mu[:, :1] + mu[:, 1:]
+    return mu
 
 
 def _linear_update(
@@ -448,15 +469,7 @@ def _linear_update(
     gated like `_kf_step` (R inflated to put an outlier on the gate).  Returns x, P, log-likelihoods (N,)."""
     y = z - x @ H.T
     PHt = P @ H.T  # (N, S, 2)
-    S = H @ PHt + R
-    Si, det = _inv2(S, with_det=True)
-    d2 = np.einsum("ni,nij,nj->n", y, Si, y)
-    if math.isfinite(gate_chi2):
-        scale = np.maximum(1.0, d2 / gate_chi2)
-        if (scale > 1.0).any():
-            S = H @ PHt + R * scale[:, None, None]
-            Si, det = _inv2(S, with_det=True)
-            d2 = np.einsum("ni,nij,nj->n", y, Si, y)
+    S, Si, det, d2, _ = _gated_innovation(H @ PHt, R, y, gate_chi2)
     K = PHt @ Si
     xn = x + np.einsum("nij,nj->ni", K, y)
     Pn = _sym(P - K @ S @ np.swapaxes(K, -1, -2))
@@ -695,18 +708,8 @@ class RoadKinematics:
             X = self._xm[slots].reshape(2 * n, 6)
             P = self._Pm[slots].reshape(2 * n, 6, 6)
             X, P, ll = _linear_update(X, P, H, np.repeat(v, 2, axis=0), np.repeat(Rv, 2, axis=0), gate)
-            X, P = X.reshape(n, 2, 6), P.reshape(n, 2, 6, 6)
-            L = ll.reshape(n, 2)
-            L = np.exp(L - L.max(axis=1, keepdims=True))
-            mu = self._mu[slots] * L
-            mu /= mu.sum(axis=1, keepdims=True)
-            mu = np.minimum(np.maximum(mu, 1e-6), 1.0)
-            mu /= mu.sum(axis=1, keepdims=True)
-            x = np.einsum("nj,njs->ns", mu, X)
-            dx = X - x[:, None, :]
-            Pm = np.einsum("nj,njst->nst", mu, P + dx[..., :, None] * dx[..., None, :])
-            self._xm[slots], self._Pm[slots], self._mu[slots] = X, P, mu
-            self._x[slots], self._P[slots] = x, _sym(Pm)
+            mu = _mode_probabilities(self._mu[slots], ll.reshape(n, 2))
+            self._store_modes(slots, X.reshape(n, 2, 6), P.reshape(n, 2, 6, 6), mu)
         else:
             X, P, _ = _linear_update(self._x[slots], self._P[slots], H, v, Rv, gate)
             self._x[slots], self._P[slots] = X, P
@@ -1117,23 +1120,20 @@ class RoadKinematics:
                 for j in (0, 1)
             ]
             xn, Pn, _, _, lj, d2j = (np.concatenate(parts) for parts in zip(*steps, strict=True))
-        # Max, sums and clip over the two modes as elementwise operations on the columns: the
-        # same numbers (a sum of two is one addition) without the reductions' per-call cost.
-        L = lj.reshape(2, n).T
-        L = np.exp(L - np.maximum(L[:, :1], L[:, 1:]))
-        mu_new = cbar * L
-        mu_new /= mu_new[:, :1] + mu_new[:, 1:]
-        mu_new = np.minimum(np.maximum(mu_new, 1e-6), 1.0)  # never lose a mode entirely
-        mu_new /= mu_new[:, :1] + mu_new[:, 1:]
+        mu_new = _mode_probabilities(cbar, lj.reshape(2, n).T)
         X = xn.reshape(2, n, S).swapaxes(0, 1)
         PP = Pn.reshape(2, n, S, S).swapaxes(0, 1)
         jump = self._jumps(slots, np.minimum(d2j[:n], d2j[n:]))  # a jump only if both modes reject it
         if jump.any():
             X[jump], PP[jump] = self._anchor(X[jump], PP[jump], z[jump, None, :], R[jump, None])
-        x = np.einsum("nj,njs->ns", mu_new, X)
+        self._store_modes(slots, X, PP, mu_new)
+
+    def _store_modes(self, slots: np.ndarray, X: np.ndarray, PP: np.ndarray, mu: np.ndarray) -> None:
+        """The IMM's mode states (n,2,S), covariances (n,2,S,S) and probabilities (n,2), and their merge."""
+        x = np.einsum("nj,njs->ns", mu, X)
         dx = X - x[:, None, :]
-        P = np.einsum("nj,njst->nst", mu_new, PP + dx[..., :, None] * dx[..., None, :])
-        self._xm[slots], self._Pm[slots], self._mu[slots] = X, PP, mu_new
+        P = np.einsum("nj,njst->nst", mu, PP + dx[..., :, None] * dx[..., None, :])
+        self._xm[slots], self._Pm[slots], self._mu[slots] = X, PP, mu
         self._x[slots], self._P[slots] = x, _sym(P)
 
     def _smooth_step(self, slots: np.ndarray, dt: np.ndarray, xy: np.ndarray) -> None:

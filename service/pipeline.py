@@ -631,18 +631,23 @@ class CameraPipeline:
             shift, cov, ok = road_shifts(self.cal, prev[1], self._image, pts, pts_m, owner, start, cfg)
             if ok.any():
                 sel = np.asarray(use)[ok]
-                floor = np.eye(2) * cfg.floor_m**2
-                self.kinematics.update_shift(ids[sel], shift[ok], cov[ok] + floor, t - prev[0])
-        size = self._frame_size or (self._frame.shape[1], self._frame.shape[0])
-        for k, rec in enumerate(recs):
+                self.kinematics.update_shift(ids[sel], shift[ok], cov[ok], t - prev[0])
+        for rec in recs:
             rec.appearance = None
-            if not rec.whole or rec.outline is None or rec.box3d is None:
-                continue
-            px = silhouette_samples(rec.outline, cfg.max_points, size, cfg.erode_px)
-            pts_m = box_surface_points(self.cal, road_corners_m(self.cal, rec.box3d.bounds[None])[0], px)
+        whole = [k for k, rec in enumerate(recs) if rec.whole and rec.outline is not None and rec.box3d is not None]
+        if whole:
+            size = self._frame_size or (self._frame.shape[1], self._frame.shape[0])
+            px = [silhouette_samples(recs[k].outline, cfg.max_points, size, cfg.erode_px) for k in whole]
+            corners = road_corners_m(self.cal, np.stack([recs[k].box3d.bounds for k in whole]))
+            owner = np.repeat(np.arange(len(whole)), [len(p) for p in px])
+            pts_m = box_surface_points(self.cal, corners, np.concatenate(px), owner)
             keep = np.all(np.isfinite(pts_m), axis=1)
-            if keep.sum() >= cfg.min_points:
-                rec.appearance = (px[keep], pts_m[keep], xy[k].copy(), t)
+            bounds = np.cumsum([0, *(len(p) for p in px)])
+            for j, k in enumerate(whole):
+                sub = keep[bounds[j] : bounds[j + 1]]
+                if sub.sum() >= cfg.min_points:
+                    rec = recs[k]
+                    rec.appearance = (px[j][sub], pts_m[bounds[j] : bounds[j + 1]][sub], xy[k].copy(), t)
         self._motion_ms += (time.perf_counter() - t0) * 1e3
 
     def _relink(self, tracks: list[Track], measured: dict[int, tuple[np.ndarray, np.ndarray]], t: float) -> None:

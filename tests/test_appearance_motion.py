@@ -181,3 +181,27 @@ def test_a_whole_image_pair_without_texture_gives_no_shift(steady: Path) -> None
     assert not ok[0] and np.isnan(cov[0]).all()
     centre = image_to_road(cal, box.corners[:4]).mean(axis=0)
     assert np.isfinite(centre).all()
+
+
+def test_appearance_config_refuses_what_cannot_work() -> None:
+    for bad in ({"max_points": 10, "min_points": 30}, {"iterations": 0}, {"huber_k": 0.0}, {"blur_sigma_px": -1.0}):
+        with pytest.raises(ValueError, match="AppearanceConfig"):
+            AppearanceConfig(**bad)
+
+
+def test_box_surface_points_of_several_boxes_at_once_are_each_boxs(steady: Path) -> None:
+    cal = load_calibration(steady / "calibration.json")
+    truth = load_truth(steady)
+    hulls, boxes = [], []
+    for v in truth.vehicles:
+        k = int(np.flatnonzero(v.fully_visible)[0]) if any(v.fully_visible) else None
+        if k is None or len(hulls) == 3:
+            continue
+        hull = cv2.convexHull(np.asarray(v.box3d_px[k], np.float32)).reshape(-1, 2)
+        hulls.append(hull)
+        boxes.append(road_corners_m(cal, boxes3d_from_contours([hull], cal)[0][0].bounds[None])[0])
+    px = [silhouette_samples(h, 100, (960, 540)) for h in hulls]
+    owner = np.repeat(np.arange(len(px)), [len(p) for p in px])
+    together = box_surface_points(cal, np.stack(boxes), np.concatenate(px), owner)
+    alone = np.concatenate([box_surface_points(cal, b, p) for b, p in zip(boxes, px, strict=True)])
+    np.testing.assert_array_equal(together, alone)
