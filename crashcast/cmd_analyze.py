@@ -2,6 +2,7 @@
 
 from __future__ import annotations
 
+import dataclasses
 import json
 from collections.abc import Callable
 from pathlib import Path
@@ -52,11 +53,18 @@ def analyze(
         help="danger threshold KEY=VALUE (repeatable; VALUE as JSON; names as in a camera config's thresholds,"
         " service/danger_config.py), e.g. ttc_s=2.0 or crash_measure=collision",
     ),
+    appearance_option: list[str] = typer.Option(
+        [],
+        "--appearance-option",
+        help="appearance-shift knob KEY=VALUE (repeatable; VALUE as JSON; names as in"
+        " service/appearance_motion.py AppearanceConfig), e.g. shares=true",
+    ),
     quiet: bool = typer.Option(False, "--quiet", "-q", help="no progress bar"),
 ) -> None:
     """Detect, track, measure, predict and warn over VIDEO; write system.json, states.jsonl,
     alerts.jsonl and timing.json into OUT."""
     from service.analyze import analyze_video, load_roi
+    from service.appearance_motion import AppearanceConfig
     from service.danger_config import DangerConfig
     from service.detect.base import DetectorError, make_detector
     from service.output_folder import OutputPathError
@@ -98,7 +106,15 @@ def analyze(
         det = make_detector(detector, **opts)
     except (DetectorError, OSError) as err:
         fail(str(err))
-    config = PipelineConfig(roi=roi_pts, danger=danger)
+    knobs = _key_values(appearance_option, "--appearance-option", fail)
+    known = {f.name for f in dataclasses.fields(AppearanceConfig)}
+    if unknown := sorted(set(knobs) - known):
+        fail(f"--appearance-option: unknown {', '.join(unknown)}; expected one of {', '.join(sorted(known))}")
+    try:
+        appearance = AppearanceConfig(**knobs)
+    except (TypeError, ValueError) as err:
+        fail(f"--appearance-option: {err}")
+    config = PipelineConfig(roi=roi_pts, danger=danger, appearance=appearance)
 
     total = info.frames if max_frames is None else min(max_frames, info.frames or max_frames)
     try:

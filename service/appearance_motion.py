@@ -39,6 +39,7 @@ __all__ = [
     "box_surface_points",
     "road_shifts",
     "silhouette_samples",
+    "unexplained_fraction",
 ]
 
 
@@ -50,6 +51,11 @@ class AppearanceConfig:
     max_points: int = 300  # pixels per vehicle (a grid over its silhouette)
     min_points: int = 30
     erode_px: int = 1  # silhouette pixels this close to its outline are left out (the background mixes in)
+    # Also align vehicles measured by their known box (a share of a merged blob, a vehicle the frame's edge
+    # cuts) on their pixels inside that box, while no nearer vehicle's box reaches into it and the known
+    # vehicles' boxes cover all but `max_unexplained` of the blob (README, "Shares of blobs").
+    shares: bool = False
+    max_unexplained: float = 0.2
     iterations: int = 6
     huber_k: float = 1.5  # residuals beyond this many robust sigmas weigh less
     pixels_per_error: float = 25.0  # neighbouring pixels share their errors (blur, 8x8 codec blocks)
@@ -69,6 +75,10 @@ class AppearanceConfig:
             )
         if not (self.max_step_m > 0 and self.converged_m > 0):
             raise ValueError("AppearanceConfig: max_step_m and converged_m must be > 0")
+        if not 0.0 <= self.max_unexplained <= 1.0:
+            raise ValueError(
+                f"AppearanceConfig: max_unexplained must be a fraction in [0, 1], got {self.max_unexplained}"
+            )
 
 
 def alignment_image(frame: np.ndarray, sigma_px: float) -> np.ndarray:
@@ -79,10 +89,15 @@ def alignment_image(frame: np.ndarray, sigma_px: float) -> np.ndarray:
 
 
 def silhouette_samples(
-    contour: np.ndarray, max_points: int, frame_size: tuple[int, int], erode_px: int = 1
+    contour: np.ndarray,
+    max_points: int,
+    frame_size: tuple[int, int],
+    erode_px: int = 1,
+    within: np.ndarray | None = None,
 ) -> np.ndarray:
-    """Pixel centres (N,2) inside outline ``contour`` (K,2), eroded by ``erode_px`` (its edge mixes in the
-    background), on a regular grid thinned to at most ``max_points``; within the frame (w, h)."""
+    """Pixel centres (N,2) inside outline ``contour`` (K,2) and, if given, polygon ``within`` (M,2), eroded
+    by ``erode_px`` (its edge mixes in the background), on a regular grid thinned to at most ``max_points``;
+    within the frame (w, h)."""
     c = np.asarray(contour, dtype=np.float64).reshape(-1, 2)
     w, h = frame_size
     x0, y0 = int(np.floor(c[:, 0].min())) - 1, int(np.floor(c[:, 1].min())) - 1
@@ -91,6 +106,10 @@ def silhouette_samples(
         return np.zeros((0, 2))
     mask = np.zeros((bh, bw), np.uint8)
     cv2.fillPoly(mask, [np.round(c - [x0, y0]).astype(np.int32)], 1)
+    if within is not None:
+        keep = np.zeros_like(mask)
+        cv2.fillPoly(keep, [np.round(np.asarray(within, dtype=np.float64) - [x0, y0]).astype(np.int32)], 1)
+        mask &= keep
     if erode_px > 0:
         mask = cv2.erode(mask, np.ones((2 * erode_px + 1, 2 * erode_px + 1), np.uint8))
     area = int(mask.sum())
@@ -101,6 +120,22 @@ def silhouette_samples(
     pts = np.column_stack([xs * step + x0, ys * step + y0]).astype(np.float64)
     inside = (pts[:, 0] >= 1) & (pts[:, 0] < w - 2) & (pts[:, 1] >= 1) & (pts[:, 1] < h - 2)
     return pts[inside]
+
+
+def unexplained_fraction(contour: np.ndarray, hulls: list[np.ndarray]) -> float:
+    """The share of the pixels inside outline ``contour`` (K,2) that none of the polygons ``hulls`` (each
+    (M,2), image pixels) covers: how much of a blob the vehicles known in it leave unexplained."""
+    c = np.asarray(contour, dtype=np.float64).reshape(-1, 2)
+    x0, y0 = int(np.floor(c[:, 0].min())) - 1, int(np.floor(c[:, 1].min())) - 1
+    bw, bh = int(np.ceil(c[:, 0].max())) - x0 + 2, int(np.ceil(c[:, 1].max())) - y0 + 2
+    mask = np.zeros((max(bh, 1), max(bw, 1)), np.uint8)
+    cv2.fillPoly(mask, [np.round(c - [x0, y0]).astype(np.int32)], 1)
+    area = int(mask.sum())
+    if area == 0:
+        return 0.0
+    for poly in hulls:
+        cv2.fillPoly(mask, [np.round(np.asarray(poly, dtype=np.float64) - [x0, y0]).astype(np.int32)], 0)
+    return float(mask.sum()) / area
 
 
 _CAMERAS: weakref.WeakKeyDictionary[Calibration, tuple[np.ndarray, np.ndarray]] = weakref.WeakKeyDictionary()

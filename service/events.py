@@ -41,6 +41,9 @@ from service.danger_config import DangerConfig
 from service.safety import CONFLICT_TYPES, KMH, PairMeasures, VehicleBatch, conflict_type, upper_triangle
 from service.schemas import Alert
 
+# Longest frame interval over which a contact between frames is inferred from the closing speed (`step`):
+# beyond it (a stall in the stream) the last positions say too little of where the vehicles met.
+MAX_SWEEP_S = 0.1
 CLOSE_CALL_TYPES = ("close_following", "conflict", "crash_predicted", "crash_detected")
 # A vehicle's direction of travel is that of its displacement over the last seconds (its velocity
 # integrated with this time constant), taken once that displacement is this long: the velocity of a
@@ -393,6 +396,7 @@ class EventEngine:
         t = float(t)
         if not math.isfinite(t) or t < self._t_last:
             raise ValueError(f"EventEngine.step: t must be finite and non-decreasing, got {t} after {self._t_last}")
+        dt = min(t - self._t_last, MAX_SWEEP_S)  # (the first frame: no interval)
         self._t_last = t
         if measures is None:
             measures = self.analyzer.update(frame, t, batch)
@@ -442,7 +446,13 @@ class EventEngine:
             # contacts (crash detection)
             mature = (batch.n_obs >= cfg.contact_min_obs) & placed
             # (after the conflicts: their records may have made some gaps exact)
-            touch = gate & upper_triangle(n) & mature[:, None] & mature[None, :] & (pm.gap <= cfg.contact_gap_m)
+            # Footprints are seen once a frame: two vehicles that close at v m/s touch between two frames, and
+            # the frame nearest the touch shows them up to half an interval's closing apart (a rear-end at
+            # 40 km/h: 0.22 m at 25 fps), after which the struck one's blob may swallow the other's.
+            with np.errstate(divide="ignore", invalid="ignore"):
+                rate = np.maximum(pm.closing, np.where(pm.ttc > 0, pm.gap / pm.ttc, 0.0))
+            reach = cfg.contact_gap_m + 0.5 * np.nan_to_num(np.maximum(rate, 0.0), posinf=0.0) * dt
+            touch = gate & upper_triangle(n) & mature[:, None] & mature[None, :] & (pm.gap <= reach)
             for i, j in zip(*(k.tolist() for k in np.nonzero(touch)), strict=True):
                 if pm.angle[i, j] >= cfg.opposite_min_deg and not self._paths_meet(batch, i, j):
                     continue  # oncoming vehicles whose outlines merged in the image as they passed

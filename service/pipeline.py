@@ -8,6 +8,7 @@ import time
 from collections.abc import Collection, Sequence
 from dataclasses import dataclass, field
 
+import cv2
 import numpy as np
 from scipy.optimize import linear_sum_assignment
 
@@ -17,6 +18,7 @@ from service.appearance_motion import (
     box_surface_points,
     road_shifts,
     silhouette_samples,
+    unexplained_fraction,
 )
 from service.box3d import Box3D, boxes3d_from_contours, road_corners_m
 from service.calibration import Calibration
@@ -25,7 +27,7 @@ from service.danger_config import DangerConfig
 from service.detect.base import Detector
 from service.detect.filters import FilterConfig, border_sides, boxes_of, filter_detections
 from service.events import EventEngine
-from service.geometry import image_to_road, road_to_image
+from service.geometry import image_to_road, road_to_camera, road_to_image
 from service.kinematics import KinematicsConfig, RoadKinematics, road_noise_std
 from service.merge_split import (
     MergeConfig,
@@ -226,9 +228,10 @@ class VehicleRecord:
     run_since: float = 0.0
     whole: bool = False  # measured this frame from its whole outline (its 3D box fitted to it)
     outline: np.ndarray | None = None  # that outline (K,2), image pixels
-    # Pixels of its silhouette in the last frame it was measured whole (N,2), their points on its box
-    # (N,3) m, that fix's road centre and time: what the next frame's appearance shift starts from.
-    appearance: tuple[np.ndarray, np.ndarray, np.ndarray, float] | None = None
+    # Pixels of its silhouette (or of its share of a blob) in the last frame it was measured (N,2), their
+    # points on its box (N,3) m, that fix's road centre, its time and whether it was measured whole: what
+    # the next frame's appearance shift starts from.
+    appearance: tuple[np.ndarray, np.ndarray, np.ndarray, float, bool] | None = None
 
 
 @dataclass
@@ -239,6 +242,7 @@ class _Part:
     corners: np.ndarray  # (8,3) its 3D box on the road, metres
     cov: np.ndarray  # (2,2) covariance of the box's road position, m²
     visible: bool  # the blob is fully visible: its sides are the vehicles'
+    blob: np.ndarray | None = None  # the merged blob's outline (K,2), image pixels
 
 
 @dataclass
@@ -375,7 +379,7 @@ class CameraPipeline:
         for di, members in fits.items():
             parent = dets[di]
             for tid, box, corners, cov in members:
-                parts[len(out)] = _Part(tid, corners, cov, bool(fully_visible[di]))
+                parts[len(out)] = _Part(tid, corners, cov, bool(fully_visible[di]), parent.contour)
                 out.append(Detection(box=box, score=parent.score, cls=parent.cls))
                 vis.append(bool(fully_visible[di]))
         return out, np.asarray(vis, dtype=bool), parts
@@ -389,7 +393,9 @@ class CameraPipeline:
             part = parts.get(tr.extra.get("det_index")) if tr.time_since_update == 0 else None
             if part is None or part.track_id != tr.id or not part.visible or tr.id not in self.records:
                 continue
-            out[tr.id] = (self._place_box(self.records[tr.id], part.corners), part.cov)
+            rec = self.records[tr.id]
+            out[tr.id] = (self._place_box(rec, part.corners), part.cov)
+            rec.outline = part.blob
         return out
 
     def _known_shapes(self, ids: list[int]) -> np.ndarray:
@@ -443,6 +449,7 @@ class CameraPipeline:
             rec = self.records[ids[k]]
             self._place_box(rec, rel[k] + np.append(xy[k], 0.0))
             rec.cut = True
+            rec.outline = todo[k].contour
             out[ids[k]] = (xy[k], cov[k])
         return out
 
@@ -607,9 +614,10 @@ class CameraPipeline:
         return self._seen_where_estimated(batch, tracks, measured)
 
     def _appearance_shifts(self, ids: np.ndarray, xy: np.ndarray, t: float) -> None:
-        """Vehicles ``ids`` just fixed at ``xy`` (N,2): how far those measured whole last frame too moved
+        """Vehicles ``ids`` just fixed at ``xy`` (N,2): how far those with samples from last frame moved
         since, from their appearance (`service.appearance_motion`), into the kinematics; then the samples
-        of those measured whole now, for the next frame."""
+        of those measured whole now (with `AppearanceConfig.shares`, of those measured by their known box
+        too: `_share_of_blob`), for the next frame."""
         cfg = self.config.appearance
         if cfg is None or self._frame is None:
             return
@@ -621,24 +629,41 @@ class CameraPipeline:
             for k, rec in enumerate(recs)
             if prev is not None and rec.appearance is not None and rec.appearance[3] == prev[0]
         ]
-        if use or any(rec.whole for rec in recs):
+        if use or any(rec.whole or (cfg.shares and rec.measured) for rec in recs):
             self._image = alignment_image(self._frame, cfg.blur_sigma_px)
         if use:
             pts = np.concatenate([recs[k].appearance[0] for k in use])
             pts_m = np.concatenate([recs[k].appearance[1] for k in use])
             owner = np.repeat(np.arange(len(use)), [len(recs[k].appearance[0]) for k in use])
             start = np.stack([xy[k] - recs[k].appearance[2] for k in use])
+            # A fix from a known box placed in a blob steps by whole work pixels: start from the course instead.
+            boxed = [j for j, k in enumerate(use) if cfg.shares and not (recs[k].whole and recs[k].appearance[4])]
+            if boxed:
+                st = self.kinematics.state(ids[np.asarray(use)[boxed]])
+                span = t - prev[0]
+                settled = st.n_obs >= SETTLED_FIXES
+                start[np.asarray(boxed)[settled]] = st.vel[settled] * span
             shift, cov, ok = road_shifts(self.cal, prev[1], self._image, pts, pts_m, owner, start, cfg)
             if ok.any():
                 sel = np.asarray(use)[ok]
                 self.kinematics.update_shift(ids[sel], shift[ok], cov[ok], t - prev[0])
         for rec in recs:
             rec.appearance = None
-        whole = [k for k, rec in enumerate(recs) if rec.whole and rec.outline is not None and rec.box3d is not None]
+        whole = [
+            k
+            for k, rec in enumerate(recs)
+            if (rec.whole or (cfg.shares and rec.measured)) and rec.outline is not None and rec.box3d is not None
+        ]
         if whole:
             size = self._frame_size or (self._frame.shape[1], self._frame.shape[0])
-            px = [silhouette_samples(recs[k].outline, cfg.max_points, size, cfg.erode_px) for k in whole]
             corners = road_corners_m(self.cal, np.stack([recs[k].box3d.bounds for k in whole]))
+            known = self._known_boxes() if not all(recs[k].whole for k in whole) else None
+            px = [
+                silhouette_samples(recs[k].outline, cfg.max_points, size, cfg.erode_px)
+                if recs[k].whole
+                else self._share_of_blob(recs[k], size, known)
+                for k in whole
+            ]
             owner = np.repeat(np.arange(len(whole)), [len(p) for p in px])
             pts_m = box_surface_points(self.cal, corners, np.concatenate(px), owner)
             keep = np.all(np.isfinite(pts_m), axis=1)
@@ -647,8 +672,42 @@ class CameraPipeline:
                 sub = keep[bounds[j] : bounds[j + 1]]
                 if sub.sum() >= cfg.min_points:
                     rec = recs[k]
-                    rec.appearance = (px[j][sub], pts_m[bounds[j] : bounds[j + 1]][sub], xy[k].copy(), t)
+                    rec.appearance = (px[j][sub], pts_m[bounds[j] : bounds[j + 1]][sub], xy[k].copy(), t, rec.whole)
         self._motion_ms += (time.perf_counter() - t0) * 1e3
+
+    def _known_boxes(self) -> tuple[list[VehicleRecord], list[np.ndarray], np.ndarray]:
+        """Every vehicle with a 3D box: its record, the image hull of its last box, and that box's distance
+        from the camera (m)."""
+        recs = [rec for rec in self.records.values() if rec.box3d is not None]
+        if not recs:
+            return [], [], np.zeros(0)
+        hulls = [cv2.convexHull(rec.box3d.corners.astype(np.float32)).reshape(-1, 2) for rec in recs]
+        centres = road_corners_m(self.cal, np.stack([rec.box3d.bounds for rec in recs])).mean(axis=1)
+        return recs, hulls, np.linalg.norm(road_to_camera(self.cal, centres), axis=1)
+
+    def _share_of_blob(
+        self, rec: VehicleRecord, size: tuple[int, int], known: tuple[list[VehicleRecord], list[np.ndarray], np.ndarray]
+    ) -> np.ndarray:
+        """Silhouette samples of a vehicle measured by its known box in a blob it shares, or one the frame
+        cuts: the blob's pixels inside its own box's image; none when that share is not surely its own
+        (``known``: `_known_boxes`)."""
+        cfg = self.config.appearance
+        recs, hulls, depth = known
+        mine = next(k for k, other in enumerate(recs) if other is rec)
+        own = depth[mine]
+        # A blob the known vehicles' boxes leave partly unexplained holds one more, unknown, which may lie
+        # inside this vehicle's box image and move otherwise (a queue's standing car): no share of it is sure.
+        if unexplained_fraction(rec.outline, hulls) > cfg.max_unexplained:
+            return np.zeros((0, 2))
+        # Nor is a share that a nearer vehicle's box image reaches into: that vehicle hides part of this one,
+        # and the pixels between the two (the road that the blob bridges, the edge of the nearer one's body
+        # beyond its box) move otherwise; taken for this one's, they drag a follower's course onto its
+        # leader's just before a rear-end (README, "Shares of blobs").
+        mine_hull = hulls[mine].astype(np.float32)
+        for k, h in enumerate(hulls):
+            if k != mine and depth[k] < own and cv2.intersectConvexConvex(mine_hull, h.astype(np.float32))[0] > 0:
+                return np.zeros((0, 2))
+        return silhouette_samples(rec.outline, cfg.max_points, size, cfg.erode_px, hulls[mine])
 
     def _relink(self, tracks: list[Track], measured: dict[int, tuple[np.ndarray, np.ndarray]], t: float) -> None:
         """New tracks that continue a lost vehicle's course take its id (`relink_*`): in the tracker,

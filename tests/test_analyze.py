@@ -368,21 +368,43 @@ def test_eval_counts_the_crashes_and_stops_the_camera_could_see() -> None:
     assert (s["stopped_half_visible"], s["stopped_half_visible_reported_within_5s"]) == (2, 1)
 
 
-def test_danger_thresholds_are_set_on_the_command_line(rear_end: tuple[Path, Path], tmp_path: Path) -> None:
+@pytest.mark.parametrize(
+    ("flag", "good", "bad"),
+    [
+        (
+            "--threshold",
+            ["crash_measure=collision", "ttc_s=2.0"],
+            [
+                ("ttc=2", "ttc: Extra inputs are not permitted"),
+                ("crash_measure=peak", "crash_measure: Input should be 'cell' or 'collision'"),
+                ("ttc_s=-1", "ttc_s: Input should be greater than 0"),
+                ("ttc_s", "--threshold expects KEY=VALUE"),
+            ],
+        ),
+        (
+            "--appearance-option",
+            ["shares=true", "max_unexplained=0.1"],
+            [
+                ("share=true", "unknown share; expected one of"),
+                ("max_unexplained=2", "max_unexplained must be a fraction in [0, 1]"),
+                ("shares", "--appearance-option expects KEY=VALUE"),
+            ],
+        ),
+    ],
+    ids=["danger thresholds", "appearance knobs"],
+)
+def test_knobs_are_set_on_the_command_line(
+    rear_end: tuple[Path, Path], tmp_path: Path, flag: str, good: list[str], bad: list[tuple[str, str]]
+) -> None:
     scene, _ = rear_end
     video, cal = str(scene / "video.mp4"), str(scene / "lines.json")
     res = _cli("analyze", video, "-c", cal, "-o", str(tmp_path / "a"), "-q", "--max-frames", "20",
-               "--threshold", "crash_measure=collision", "--threshold", "ttc_s=2.0")  # fmt: skip
+               *[arg for kv in good for arg in (flag, kv)])  # fmt: skip
     assert res.returncode == 0, res.stderr
     assert json.loads(res.stdout.strip().splitlines()[-1])["frames"] == 20
     # A misspelt name, a wrong value and a malformed option are refused before any frame is read,
     # saying what was wrong, and nothing is written.
-    for bad, said in (
-        ("ttc=2", "ttc: Extra inputs are not permitted"),
-        ("crash_measure=peak", "crash_measure: Input should be 'cell' or 'collision'"),
-        ("ttc_s=-1", "ttc_s: Input should be greater than 0"),
-        ("ttc_s", "--threshold expects KEY=VALUE"),
-    ):
-        res = _cli("analyze", video, "-c", cal, "-o", str(tmp_path / "b"), "-q", "--threshold", bad)
-        assert res.returncode == 2 and said in res.stderr, (bad, res.stderr)
+    for kv, said in bad:
+        res = _cli("analyze", video, "-c", cal, "-o", str(tmp_path / "b"), "-q", flag, kv)
+        assert res.returncode == 2 and said in res.stderr, (kv, res.stderr)
     assert not (tmp_path / "b").exists()

@@ -14,6 +14,7 @@ from service.appearance_motion import (
     box_surface_points,
     road_shifts,
     silhouette_samples,
+    unexplained_fraction,
 )
 from service.box3d import boxes3d_from_contours, road_corners_m
 from service.calibration_file import load_calibration
@@ -184,7 +185,13 @@ def test_a_whole_image_pair_without_texture_gives_no_shift(steady: Path) -> None
 
 
 def test_appearance_config_refuses_what_cannot_work() -> None:
-    for bad in ({"max_points": 10, "min_points": 30}, {"iterations": 0}, {"huber_k": 0.0}, {"blur_sigma_px": -1.0}):
+    for bad in (
+        {"max_points": 10, "min_points": 30},
+        {"iterations": 0},
+        {"huber_k": 0.0},
+        {"blur_sigma_px": -1.0},
+        {"max_unexplained": 1.5},
+    ):
         with pytest.raises(ValueError, match="AppearanceConfig"):
             AppearanceConfig(**bad)
 
@@ -205,3 +212,61 @@ def test_box_surface_points_of_several_boxes_at_once_are_each_boxs(steady: Path)
     together = box_surface_points(cal, np.stack(boxes), np.concatenate(px), owner)
     alone = np.concatenate([box_surface_points(cal, b, p) for b, p in zip(boxes, px, strict=True)])
     np.testing.assert_array_equal(together, alone)
+
+
+def test_a_share_of_a_blob_is_sampled_inside_its_box() -> None:
+    # A blob of two vehicles side by side, 0..100 x 0..40 px; this one's box image is its left part.
+    blob = np.array([[0, 0], [100, 0], [100, 40], [0, 40]], dtype=float)
+    own = np.array([[-5, -5], [45, -5], [45, 45], [-5, 45]], dtype=float)
+    pts = silhouette_samples(blob, 200, (640, 480), 1, within=own)
+    assert len(pts) >= 100
+    assert pts[:, 0].max() < 45 and pts[:, 0].min() >= 1 and pts[:, 1].min() >= 1 and pts[:, 1].max() <= 39
+    whole = silhouette_samples(blob, 200, (640, 480), 1)
+    assert whole[:, 0].max() > 90  # (the same outline without the box: all of it)
+
+
+def test_the_unexplained_share_of_a_blob_is_what_no_known_box_covers() -> None:
+    blob = np.array([[0, 0], [100, 0], [100, 40], [0, 40]], dtype=float)
+    left = np.array([[-5, -5], [50, -5], [50, 45], [-5, 45]], dtype=float)
+    right = np.array([[50, -5], [105, -5], [105, 45], [50, 45]], dtype=float)
+    assert unexplained_fraction(blob, [left, right]) < 0.02  # two vehicles that are the whole blob
+    assert 0.45 < unexplained_fraction(blob, [left]) < 0.55  # one more vehicle, unknown, in the right half
+    assert unexplained_fraction(blob, []) == 1.0
+
+
+@pytest.fixture(scope="module")
+def following(tmp_path_factory: pytest.TempPathFactory) -> Path:
+    # Dense traffic 0.6 s apart seen from a 7 m pole: cars merge in the image and enter it cut by its edge.
+    scene = tmp_path_factory.mktemp("appearance") / "following"
+    camera = {"height_m": 7.0, "pitch_deg": 10.0, "yaw_deg": -30.0, "roll_deg": 2.0, "fov_deg": 70.0}
+    spec = make_scene("following", seed=5, duration=5.0, width=960, height=540, camera=camera)
+    render_scene(spec, scene, progress=False)
+    return scene
+
+
+def test_with_shares_vehicles_measured_by_their_known_box_are_aligned_too(following: Path) -> None:
+    # `shares`: a vehicle measured as its share of a merged blob (or one the frame's edge cuts) is placed by
+    # its known box, and then aligned on its pixels inside that box, as a whole vehicle is on its outline.
+    from service.detect.base import make_detector
+    from service.pipeline import CameraPipeline, PipelineConfig
+
+    cal = load_calibration(following / "calibration.json")
+    truth = load_truth(following)
+    errors: dict[bool, list[float]] = {False: [], True: []}
+    for shares in (False, True):
+        pipe = CameraPipeline(cal, make_detector("motion"), PipelineConfig(appearance=AppearanceConfig(shares=shares)))
+        aligned = 0
+        _, it = frames(following / "video.mp4")
+        for f, t, frame, *_ in it:
+            res = pipe.process(frame, t, f)
+            for s in res.state.vehicles:
+                rec = pipe.records[s.id]
+                if not rec.measured or rec.whole:
+                    continue
+                aligned += rec.appearance is not None  # (samples for the next frame's shift)
+                near = [(v, v.frame.index(f)) for v in truth.vehicles if f in v.frame]
+                v, k = min(near, key=lambda vk: np.hypot(vk[0].x_m[vk[1]] - s.x_m, vk[0].y_m[vk[1]] - s.y_m))
+                if s.speed_settled and np.hypot(v.x_m[k] - s.x_m, v.y_m[k] - s.y_m) < 2.0:
+                    errors[shares].append(abs(s.speed_kmh - v.speed_kmh[k]))
+        assert (aligned >= 10) if shares else (aligned == 0), aligned
+    assert len(errors[True]) >= 10 and np.median(errors[True]) < 1.5, np.median(errors[True])

@@ -857,3 +857,34 @@ def test_two_tracks_on_one_outline_from_the_start_are_no_crash_when_one_of_them_
 
     alerts, _ = run(one_blob, 6.0)
     assert of(alerts, "crash_detected") == []
+
+
+def _hit_between_frames(t: float, last_gap_m: float) -> list[tuple[float, ...]]:
+    """`_hit_then_merged`'s cars, but they meet between two frames: the last frame that shows the follower
+    (``T_HIT - DT``) has it ``last_gap_m`` behind the leader, closing at 15 m/s, and in the next one it is
+    already inside the leader's blob (only the leader's track is left)."""
+    rows = _hit_then_merged(t)
+    if t > T_HIT - DT / 2:
+        return rows[:1]
+    x2 = rows[0][1]
+    gap = last_gap_m + 15.0 * (T_HIT - DT - t)
+    return [rows[0], (1, x2 - L - gap, 0, 25, 0, 0, 0)]
+
+
+def test_a_rear_end_that_meets_between_two_frames_is_still_a_contact():
+    # At 15 m/s closing each frame shows the follower 0.6 m nearer: the last one before it vanishes into the
+    # leader's blob shows it up to that far behind, here 0.25 m (they meet 17 ms later), never within
+    # `contact_gap_m` (5 cm).  The impact's signature follows: it is a crash.
+    alerts, _ = run(lambda t: _hit_between_frames(t, 0.25), 6.0)
+    det = of(alerts, "crash_detected")
+    assert det and det[0].vehicles == [1, 2]
+
+    # Neighbours 0.2 m apart that close far slower than that in a frame do not touch.
+    def side(t: float) -> list[tuple[float, ...]]:
+        return [
+            (1, 10 * t, 0, 10, 0, 0, 0),
+            (2, 10 * t, W + 0.2 + max(0.0, 0.1 - 0.5 * t), 10, -0.5 if t < 0.2 else 0, 0, 0),
+        ]
+
+    alerts, engine = run(side, 3.0)
+    assert of(alerts, "crash_detected") == [] and not engine._contacts

@@ -21,7 +21,7 @@ from test_events import make_batch as scripted_batch
 from service.danger import FrameMeasures
 from service.danger_config import DangerConfig
 from service.danger_map import danger_map
-from service.events import KMH, EventEngine, _overlap_fraction, _Sustain, _Vehicle, conflict_type
+from service.events import KMH, MAX_SWEEP_S, EventEngine, _overlap_fraction, _Sustain, _Vehicle, conflict_type
 from service.gaps import _NEXT, _touching, pair_gaps, pairwise_gaps
 from service.safety import (
     _NEXT4,
@@ -441,6 +441,7 @@ class _RefEngine(EventEngine):
         t = float(t)
         if not math.isfinite(t) or t < self._t_last:
             raise ValueError(f"EventEngine.step: t must be finite and non-decreasing, got {t} after {self._t_last}")
+        dt = min(t - self._t_last, MAX_SWEEP_S)
         self._t_last = t
         if measures is None:
             measures = self.analyzer.update(frame, t, batch)
@@ -487,7 +488,15 @@ class _RefEngine(EventEngine):
                 # Far away (a pixel is metres of road) or coasting, a footprint may touch another by chance.
                 mature &= np.sqrt(np.linalg.eigvalsh(batch.pred_cov[:, 0])[:, -1]) <= cfg.contact_max_pos_std_m
             # (after the conflicts: their records may have made some gaps exact)
-            touch = gate & mature[:, None] & mature[None, :] & (pm.gap <= cfg.contact_gap_m)
+            # (the rule since: a pair closing at v m/s touches within v * dt / 2 of its gap, between frames)
+            reach = np.full((n, n), cfg.contact_gap_m)
+            for i in range(n):
+                for j in range(n):
+                    a = float(pm.closing[i, j])
+                    b = float(pm.gap[i, j]) / float(pm.ttc[i, j]) if pm.ttc[i, j] > 0 else 0.0
+                    rate = math.nan if math.isnan(a) or math.isnan(b) else max(a, b, 0.0)
+                    reach[i, j] += 0.5 * (rate if math.isfinite(rate) else 0.0) * dt
+            touch = gate & mature[:, None] & mature[None, :] & (pm.gap <= reach)
             for i, j in zip(*(k.tolist() for k in np.nonzero(np.triu(touch, k=1))), strict=True):
                 if pm.angle[i, j] >= cfg.opposite_min_deg and not self._paths_meet(batch, i, j):
                     continue  # oncoming vehicles whose outlines merged in the image as they passed
