@@ -98,17 +98,13 @@ def silhouette_samples(
     """Pixel centres (N,2) inside outline ``contour`` (K,2) and, if given, polygon ``within`` (M,2), eroded
     by ``erode_px`` (its edge mixes in the background), on a regular grid thinned to at most ``max_points``;
     within the frame (w, h)."""
-    c = np.asarray(contour, dtype=np.float64).reshape(-1, 2)
     w, h = frame_size
-    x0, y0 = int(np.floor(c[:, 0].min())) - 1, int(np.floor(c[:, 1].min())) - 1
-    bw, bh = int(np.ceil(c[:, 0].max())) - x0 + 2, int(np.ceil(c[:, 1].max())) - y0 + 2
-    if bw <= 2 or bh <= 2:
+    mask, (x0, y0) = _outline_mask(contour)
+    if mask.shape[0] <= 2 or mask.shape[1] <= 2:
         return np.zeros((0, 2))
-    mask = np.zeros((bh, bw), np.uint8)
-    cv2.fillPoly(mask, [np.round(c - [x0, y0]).astype(np.int32)], 1)
     if within is not None:
         keep = np.zeros_like(mask)
-        cv2.fillPoly(keep, [np.round(np.asarray(within, dtype=np.float64) - [x0, y0]).astype(np.int32)], 1)
+        _fill(keep, within, (x0, y0), 1)
         mask &= keep
     if erode_px > 0:
         mask = cv2.erode(mask, np.ones((2 * erode_px + 1, 2 * erode_px + 1), np.uint8))
@@ -125,17 +121,28 @@ def silhouette_samples(
 def unexplained_fraction(contour: np.ndarray, hulls: list[np.ndarray]) -> float:
     """The share of the pixels inside outline ``contour`` (K,2) that none of the polygons ``hulls`` (each
     (M,2), image pixels) covers: how much of a blob the vehicles known in it leave unexplained."""
-    c = np.asarray(contour, dtype=np.float64).reshape(-1, 2)
-    x0, y0 = int(np.floor(c[:, 0].min())) - 1, int(np.floor(c[:, 1].min())) - 1
-    bw, bh = int(np.ceil(c[:, 0].max())) - x0 + 2, int(np.ceil(c[:, 1].max())) - y0 + 2
-    mask = np.zeros((max(bh, 1), max(bw, 1)), np.uint8)
-    cv2.fillPoly(mask, [np.round(c - [x0, y0]).astype(np.int32)], 1)
+    mask, origin = _outline_mask(contour)
     area = int(mask.sum())
     if area == 0:
         return 0.0
     for poly in hulls:
-        cv2.fillPoly(mask, [np.round(np.asarray(poly, dtype=np.float64) - [x0, y0]).astype(np.int32)], 0)
+        _fill(mask, poly, origin, 0)
     return float(mask.sum()) / area
+
+
+def _outline_mask(contour: np.ndarray) -> tuple[np.ndarray, tuple[int, int]]:
+    """The pixels inside outline ``contour`` (K,2) as a uint8 mask of its box padded by a pixel, and the
+    image position (x0, y0) of the mask's corner."""
+    c = np.asarray(contour, dtype=np.float64).reshape(-1, 2)
+    x0, y0 = int(np.floor(c[:, 0].min())) - 1, int(np.floor(c[:, 1].min())) - 1
+    bw, bh = int(np.ceil(c[:, 0].max())) - x0 + 2, int(np.ceil(c[:, 1].max())) - y0 + 2
+    mask = np.zeros((max(bh, 1), max(bw, 1)), np.uint8)
+    _fill(mask, c, (x0, y0), 1)
+    return mask, (x0, y0)
+
+
+def _fill(mask: np.ndarray, poly: np.ndarray, origin: tuple[int, int], value: int) -> None:
+    cv2.fillPoly(mask, [np.round(np.asarray(poly, dtype=np.float64) - origin).astype(np.int32)], value)
 
 
 _CAMERAS: weakref.WeakKeyDictionary[Calibration, tuple[np.ndarray, np.ndarray]] = weakref.WeakKeyDictionary()

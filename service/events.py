@@ -396,7 +396,7 @@ class EventEngine:
         t = float(t)
         if not math.isfinite(t) or t < self._t_last:
             raise ValueError(f"EventEngine.step: t must be finite and non-decreasing, got {t} after {self._t_last}")
-        dt = min(t - self._t_last, MAX_SWEEP_S)  # (the first frame: no interval)
+        dt = min(t - self._t_last, MAX_SWEEP_S) if math.isfinite(self._t_last) else 0.0  # (first frame: none)
         self._t_last = t
         if measures is None:
             measures = self.analyzer.update(frame, t, batch)

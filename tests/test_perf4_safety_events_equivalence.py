@@ -441,7 +441,7 @@ class _RefEngine(EventEngine):
         t = float(t)
         if not math.isfinite(t) or t < self._t_last:
             raise ValueError(f"EventEngine.step: t must be finite and non-decreasing, got {t} after {self._t_last}")
-        dt = min(t - self._t_last, MAX_SWEEP_S)
+        dt = min(t - self._t_last, MAX_SWEEP_S) if math.isfinite(self._t_last) else 0.0
         self._t_last = t
         if measures is None:
             measures = self.analyzer.update(frame, t, batch)
