@@ -629,7 +629,13 @@ class CameraPipeline:
             for k, rec in enumerate(recs)
             if prev is not None and rec.appearance is not None and rec.appearance[3] == prev[0]
         ]
-        if use or any(rec.whole or (cfg.shares and rec.measured) for rec in recs):
+        # Vehicles whose samples are taken now: the whole ones, and with `shares` those placed by their known box.
+        sampled = [
+            k
+            for k, rec in enumerate(recs)
+            if (rec.whole or (cfg.shares and rec.measured)) and rec.outline is not None and rec.box3d is not None
+        ]
+        if use or sampled:
             self._image = alignment_image(self._frame, cfg.blur_sigma_px)
         if use:
             pts = np.concatenate([recs[k].appearance[0] for k in use])
@@ -649,26 +655,21 @@ class CameraPipeline:
                 self.kinematics.update_shift(ids[sel], shift[ok], cov[ok], t - prev[0])
         for rec in recs:
             rec.appearance = None
-        whole = [
-            k
-            for k, rec in enumerate(recs)
-            if (rec.whole or (cfg.shares and rec.measured)) and rec.outline is not None and rec.box3d is not None
-        ]
-        if whole:
+        if sampled:
             size = self._frame_size or (self._frame.shape[1], self._frame.shape[0])
-            corners = road_corners_m(self.cal, np.stack([recs[k].box3d.bounds for k in whole]))
-            known = self._known_boxes() if not all(recs[k].whole for k in whole) else None
+            corners = road_corners_m(self.cal, np.stack([recs[k].box3d.bounds for k in sampled]))
+            known = self._known_boxes() if not all(recs[k].whole for k in sampled) else None
             px = [
                 silhouette_samples(recs[k].outline, cfg.max_points, size, cfg.erode_px)
                 if recs[k].whole
                 else self._share_of_blob(recs[k], size, known)
-                for k in whole
+                for k in sampled
             ]
-            owner = np.repeat(np.arange(len(whole)), [len(p) for p in px])
+            owner = np.repeat(np.arange(len(sampled)), [len(p) for p in px])
             pts_m = box_surface_points(self.cal, corners, np.concatenate(px), owner)
             keep = np.all(np.isfinite(pts_m), axis=1)
             bounds = np.cumsum([0, *(len(p) for p in px)])
-            for j, k in enumerate(whole):
+            for j, k in enumerate(sampled):
                 sub = keep[bounds[j] : bounds[j + 1]]
                 if sub.sum() >= cfg.min_points:
                     rec = recs[k]
@@ -681,7 +682,7 @@ class CameraPipeline:
         recs = [rec for rec in self.records.values() if rec.box3d is not None]
         if not recs:
             return [], [], np.zeros(0)
-        hulls = [cv2.convexHull(rec.box3d.corners.astype(np.float32)).reshape(-1, 2) for rec in recs]
+        hulls = [cv2.convexHull(rec.box3d.corners.astype(np.float32)).reshape(-1, 2) for rec in recs]  # (float32)
         centres = road_corners_m(self.cal, np.stack([rec.box3d.bounds for rec in recs])).mean(axis=1)
         return recs, hulls, np.linalg.norm(road_to_camera(self.cal, centres), axis=1)
 
@@ -694,7 +695,6 @@ class CameraPipeline:
         cfg = self.config.appearance
         recs, hulls, depth = known
         mine = next(k for k, other in enumerate(recs) if other is rec)
-        own = depth[mine]
         # A blob the known vehicles' boxes leave partly unexplained holds one more, unknown, which may lie
         # inside this vehicle's box image and move otherwise (a queue's standing car): no share of it is sure.
         if unexplained_fraction(rec.outline, hulls) > cfg.max_unexplained:
@@ -703,9 +703,8 @@ class CameraPipeline:
         # and the pixels between the two (the road that the blob bridges, the edge of the nearer one's body
         # beyond its box) move otherwise; taken for this one's, they drag a follower's course onto its
         # leader's just before a rear-end (README, "Shares of blobs").
-        mine_hull = hulls[mine].astype(np.float32)
-        for k, h in enumerate(hulls):
-            if k != mine and depth[k] < own and cv2.intersectConvexConvex(mine_hull, h.astype(np.float32))[0] > 0:
+        for k in np.flatnonzero(depth < depth[mine]).tolist():
+            if cv2.intersectConvexConvex(hulls[mine], hulls[k])[0] > 0:
                 return np.zeros((0, 2))
         return silhouette_samples(rec.outline, cfg.max_points, size, cfg.erode_px, hulls[mine])
 
