@@ -6,7 +6,7 @@ from __future__ import annotations
 import math
 import time
 from collections.abc import Collection, Sequence
-from dataclasses import dataclass, field
+from dataclasses import dataclass, field, replace
 
 import cv2
 import numpy as np
@@ -142,7 +142,9 @@ class PipelineConfig:
     # within `relink_chi2` (squared Mahalanobis, 2 dof: 99 %) of the lost vehicle's predicted
     # position, nearer than `switch_min_jump_m` (what the switch test calls the same vehicle), and of
     # its size, it takes the lost vehicle's id and course.  Only vehicles last measured at most
-    # `relink_gap_s` ago, with a course (`min_report_obs` fixes); 0 disables.
+    # `relink_gap_s` ago, with a course (`min_report_obs` fixes), and without a fix this frame: their image
+    # track coasting, gone on with another vehicle (a switch), or matched to a box that gave no fix (then
+    # the new fix must lie within their footprint); 0 disables.
     relink_gap_s: float = 1.0
     relink_chi2: float = 9.21
     # A vehicle tracked in the picture but not measured (cut by the frame's edge, in an unsplit blob,
@@ -267,6 +269,7 @@ class CameraPipeline:
         self.kinematics = RoadKinematics(self.config.kinematics)
         self.events = EventEngine(self.config.danger)
         self.records: dict[int, VehicleRecord] = {}
+        self._untracked: set[int] = set()  # vehicles whose image track went on with another (`_relink`)
         self.horizons = np.asarray(self.config.horizons, dtype=np.float64)
         self._reported = [int(np.argmin(np.abs(self.horizons - h))) for h in REPORTED_HORIZONS]
         self._frame_size: tuple[int, int] | None = None
@@ -566,20 +569,28 @@ class CameraPipeline:
             self.kinematics.forget(gone)
             for i in gone:
                 del self.records[i]
+        for i in [i for i in self._untracked if i not in self.kinematics]:  # (their course expired unclaimed)
+            self._untracked.discard(i)
+            self.records.pop(i, None)
         switched = self._switched(measured, t)
         for i, held in self._reversed(measured, t).items():
             switched.setdefault(i, held)  # (a switch's held fixes are the new vehicle's already)
         for old, held in switched.items():
             new = self.tracker.split(old)
             measured[new] = measured.pop(old)
-            rec = self.records[new] = self.records.pop(old)
-            rec.dims, rec.size_rejects = [], 0  # the size it learnt was the other vehicle's
-            rec.course = rec.run = 0  # ... and so was the course
-            rec.appearance = None  # ... and its last appearance
-            self.kinematics.forget([old])
+            rec = self.records[old]
+            # The image track went on with another vehicle, which starts afresh: its size, course and
+            # appearance are to learn.  The vehicle it left is still on the road, where its course puts it;
+            # its course and size stay (no image track holds them) for a track that starts there (`_relink`).
+            self.records[new] = replace(
+                rec, footprint_rel=rec.footprint_rel.copy(), dims=[], size_rejects=0, far_fixes=[],
+                recent=list(held), course=0, run=0, appearance=None,
+            )  # fmt: skip
+            rec.box3d, rec.outline, rec.far_fixes = None, None, []
+            rec.measured = rec.whole = rec.cut = False
+            self._untracked.add(old)
             for t_h, xy_h, noise_h in held:  # the new vehicle's course starts with its held fixes
                 self._update_kinematics(np.array([new]), t_h, xy_h[None], [noise_h])
-            rec.recent = list(held)
             _retag(tracks, old, new)
         self._relink(tracks, measured, t)
         if measured:
@@ -710,7 +721,8 @@ class CameraPipeline:
 
     def _relink(self, tracks: list[Track], measured: dict[int, tuple[np.ndarray, np.ndarray]], t: float) -> None:
         """New tracks that continue a lost vehicle's course take its id (`relink_*`): in the tracker,
-        the records, ``measured`` and ``tracks`` (whose lost entry, if it was coasting there, goes)."""
+        the records, ``measured`` and ``tracks`` (whose lost entry, if it was coasting there, goes; if it was
+        matched to another box, that image track goes on under a new id)."""
         cfg = self.config
         if cfg.relink_gap_s <= 0 or not self._clock_behind(t):
             return
@@ -722,7 +734,7 @@ class CameraPipeline:
         lost = known[
             (t - self.kinematics.last_seen(known) <= cfg.relink_gap_s)
             & (self.kinematics.fix_counts(known) >= cfg.min_report_obs)
-            & np.array([i not in seen and i not in measured for i in known.tolist()], dtype=bool)
+            & np.array([i not in measured for i in known.tolist()], dtype=bool)
         ]
         if not lost.size:
             return
@@ -733,6 +745,15 @@ class CameraPipeline:
         S = cov[None, :, :, :] + R[:, None, :, :]
         m2 = np.einsum("nla,nlab,nlb->nl", d, np.linalg.inv(S), d)
         ok = (m2 <= cfg.relink_chi2) & (np.hypot(d[..., 0], d[..., 1]) <= cfg.switch_min_jump_m)
+        # A vehicle whose image track was matched this frame but gave no fix may have had its box taken by
+        # another vehicle as a blob they shared came apart (a car passing a wreck): the image tracker handed
+        # the vehicle's own piece to a new track.  Then that new track's fix lies within the vehicle's own
+        # footprint where its course puts it, a spot no other vehicle can occupy at the same time.
+        elsewhere = np.array([i in seen for i in lost.tolist()], dtype=bool)
+        if elsewhere.any():
+            recs = [self.records.get(i) for i in lost[elsewhere].tolist()]
+            half = np.stack([np.ptp(r.footprint_rel, axis=0) / 2 if r is not None else np.zeros(2) for r in recs])
+            ok[:, elsewhere] &= np.all(np.abs(d[:, elsewhere]) <= half[None], axis=2)
         size = [np.ptp(self.records[i].footprint_rel, axis=0) for i in new]  # (extent along, across the road)
         for a, b in zip(*np.nonzero(ok), strict=True):  # (a size that is not the lost vehicle's: another)
             rec = self.records.get(int(lost[b]))
@@ -744,6 +765,8 @@ class CameraPipeline:
             if not ok[a, b]:
                 continue
             nid, oid = new[a], int(lost[b])
+            if elsewhere[b]:  # (its image track goes on with the other vehicle, as a new one)
+                _retag(tracks, oid, self.tracker.split(oid))
             self.tracker.adopt(nid, oid)
             measured[oid] = measured.pop(nid)
             rec = self.records.pop(nid)
@@ -751,6 +774,7 @@ class CameraPipeline:
             if old is not None:
                 rec.dims = [*old.dims, *rec.dims]
             self.records[oid] = rec
+            self._untracked.discard(oid)
             tracks[:] = [tr for tr in tracks if tr.id != oid]
             _retag(tracks, nid, oid)
 

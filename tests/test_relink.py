@@ -108,3 +108,28 @@ def test_tracker_adopt_ends_the_lost_track_and_hands_on_its_id() -> None:
     assert tr.removed_ids == []
     with pytest.raises(KeyError, match="no live track"):
         tr.adopt(new.id, old.id)
+
+
+class _DuplicateCamera:
+    """A car standing at 30 m; from frame 30 on the detector also gives a second box on it, with no outline
+    to fit a 3D box to, where the car's image box was, while the car's own outline lies 3 px aside: the image
+    tracker keeps the car's track on the box that gives no fix and starts a new track on the outline."""
+
+    def __init__(self, cal) -> None:
+        self.cal = cal
+
+    def detect(self, frame: np.ndarray, t: float) -> list[Detection]:
+        corners = box_corners(self.cal, 30.0, 0.0)
+        if int(round(t * FPS)) < 30:
+            return [outline_detection(corners)]
+        box = np.concatenate([corners.min(axis=0), corners.max(axis=0)])
+        return [Detection(box=box, score=0.9, cls="car"), outline_detection(corners + np.array([3.0, 0.0]))]
+
+
+def test_a_new_track_on_a_vehicle_whose_own_track_gives_no_fix_takes_its_id() -> None:
+    cal = edge_calibration()
+    states = [{v.id: v.x_m for v in st.vehicles} for st in run_states(cal, _DuplicateCamera(cal), PipelineConfig(), 60)]
+    (car,) = states[29]
+    # One vehicle throughout, the car's id on its own outline's fixes, not two at one place.
+    assert all(set(s) == {car} for s in states[29:])
+    assert all(abs(s[car] - 30.0) < 0.3 for s in states[29:])

@@ -73,6 +73,34 @@ def test_a_track_handed_on_to_another_vehicle_becomes_a_new_vehicle() -> None:
     assert np.median([s[b_id] for s in states[k0 + 15 :]]) == pytest.approx(KMH_B, abs=1.5)
 
 
+class _BackCamera(_HandoverCamera):
+    """The handover, then A seen again beside B 0.4 s later (a blob that had hidden it came apart)."""
+
+    def detect(self, frame: np.ndarray, t: float) -> list[Detection]:
+        shown = super().detect(frame, t)
+        if int(round(t * FPS)) >= int(T_SWITCH * FPS) + 10:
+            shown.append(_car(self.cal, self.car_a(t)))
+        return shown
+
+
+def test_the_vehicle_a_switched_track_left_keeps_its_id_when_it_is_seen_again() -> None:
+    cal = edge_calibration()
+    states = [
+        {v.id: (v.x_m, v.speed_kmh) for v in st.vehicles}
+        for st in run_states(cal, _BackCamera(cal), PipelineConfig(), 125)
+    ]
+    k0 = int(T_SWITCH * FPS)
+    (a_id,) = states[k0 - 1]
+    # A, seen again, goes on as the vehicle it was, with its course (its speed right at once); B is another.
+    end = states[-1]
+    assert len(end) == 2 and a_id in end
+    assert abs(end[a_id][0] - _BackCamera.car_a(124 / FPS)[0]) < 0.5
+    back = next(k for k in range(k0 + 10, len(states)) if a_id in states[k])
+    assert back <= k0 + 14 and all(abs(s[a_id][1] - KMH_A) < 1.5 for s in states[back:])
+    (b_id,) = set(end) - {a_id}
+    assert abs(end[b_id][1] - KMH_B) < 1.5
+
+
 def test_one_far_fix_is_an_outlier_not_a_new_vehicle() -> None:
     k0 = int(T_SWITCH * FPS)
     states = _run(PipelineConfig(), only={k0})
