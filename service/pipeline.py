@@ -583,9 +583,8 @@ class CameraPipeline:
             # appearance are to learn.  The vehicle it left is still on the road, where its course puts it;
             # its course and size stay (no image track holds them) for a track that starts there (`_relink`).
             self.records[new] = replace(
-                rec, footprint_rel=rec.footprint_rel.copy(), dims=[], size_rejects=0, far_fixes=[],
-                recent=list(held), course=0, run=0, appearance=None,
-            )  # fmt: skip
+                rec, dims=[], size_rejects=0, far_fixes=[], recent=list(held), course=0, run=0, appearance=None
+            )
             rec.box3d, rec.outline, rec.far_fixes = None, None, []
             rec.measured = rec.whole = rec.cut = False
             self._untracked.add(old)
